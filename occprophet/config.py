@@ -1,0 +1,351 @@
+"""Validated configuration: one pydantic model per concern, named presets, ``--set`` overrides.
+
+A preset is a YAML file in ``occprophet/presets/``; it may name a ``base`` preset and state only
+its differences (a variant is data, not a copy).  Every model is strict: an unknown key or a bad
+value fails with :class:`ConfigError`, whose message names the dotted key and what is allowed.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+from pathlib import Path
+from typing import Any, Literal, get_args
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+PRESET_DIR = Path(__file__).parent / "presets"
+
+Backbone = Literal["r18", "r34", "r34-dcn-gc", "r50"]
+Representation = Literal["e4a", "bev", "tpv"]
+ForecasterMode = Literal["conditional", "conditional_ta", "linear"]
+Architecture = Literal["occprophet", "ocfnet"]
+WarpMode = Literal["bilinear", "nearest", "off"]
+Task = Literal["inflated-gmo", "fine-gmo", "inflated-gmo+fine-gso", "fine-gmo+fine-gso"]
+Precision = Literal["fp32", "bf16", "fp16"]
+
+#: classes (free included) each Cam4DOcc task predicts
+TASK_CLASSES: dict[str, int] = {
+    "inflated-gmo": 2, "fine-gmo": 2, "inflated-gmo+fine-gso": 3, "fine-gmo+fine-gso": 3,
+}
+
+
+class ConfigError(ValueError):
+    """A configuration problem, with the dotted key that caused it."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+class GridConfig(_Strict):
+    """The voxel grid, in the present frame's ego/LiDAR coordinates (metres).
+
+    Labels live on the fine grid (``label_voxel``); the network's feature grid is
+    ``feature_stride`` times coarser (paper: 0.2 m labels 512x512x40, 0.8 m features 128x128x10).
+    """
+
+    lower: tuple[float, float, float] = (-51.2, -51.2, -5.0)
+    upper: tuple[float, float, float] = (51.2, 51.2, 3.0)
+    label_voxel: float = Field(0.2, gt=0)
+    feature_stride: int = Field(4, ge=1)
+
+    @property
+    def feature_voxel(self) -> float:
+        return self.label_voxel * self.feature_stride
+
+    @property
+    def label_shape(self) -> tuple[int, int, int]:
+        return tuple(round((u - lo) / self.label_voxel) for lo, u in zip(self.lower, self.upper))
+
+    @property
+    def feature_shape(self) -> tuple[int, int, int]:
+        return tuple(n // self.feature_stride for n in self.label_shape)
+
+    @model_validator(mode="after")
+    def _divisible(self) -> GridConfig:
+        for axis, lo, up in zip("xyz", self.lower, self.upper):
+            extent = (up - lo) / self.label_voxel
+            if up <= lo or abs(extent - round(extent)) > 1e-6:
+                raise ValueError(
+                    f"grid {axis}: extent {up - lo:g} m is not a positive multiple of "
+                    f"label_voxel {self.label_voxel:g} m")
+            if round(extent) % self.feature_stride:
+                raise ValueError(
+                    f"grid {axis}: {round(extent)} label voxels not divisible by "
+                    f"feature_stride {self.feature_stride}")
+        return self
+
+
+class CameraConfig(_Strict):
+    """The surround rig as the network sees it (after resize/crop)."""
+
+    names: tuple[str, ...] = (
+        "CAM_FRONT_LEFT", "CAM_FRONT", "CAM_FRONT_RIGHT",
+        "CAM_BACK_LEFT", "CAM_BACK", "CAM_BACK_RIGHT",
+    )
+    image_size: tuple[int, int] = (448, 800)  # (H, W) network input
+
+    @property
+    def num_cameras(self) -> int:
+        return len(self.names)
+
+
+class LossConfig(_Strict):
+    """Defaults are the official code's effective factors (0.5 CE, 0.5*0.1 SmoothL1, weight 5)."""
+
+    occupancy_weight: float = Field(0.5, ge=0)
+    flow_weight: float = Field(0.05, ge=0)
+    class_weight: float = Field(5.0, gt=0)
+
+
+class ModelConfig(_Strict):
+    architecture: Architecture = "occprophet"
+    # image side
+    backbone: Backbone = "r34-dcn-gc"
+    pretrained: str | None = None  # local path to a torchvision ResNet state dict
+    fpn_channels: int = Field(128, ge=1)  # per FPN level; 4 levels are concatenated
+    image_stride: Literal[8, 16] = 16
+    depth_start: float = 2.0
+    depth_stop: float = 58.0
+    depth_step: float = 0.5
+    depth_mid_channels: int = Field(512, ge=1)
+    lift_channels: int = Field(64, ge=1)  # LSS context channels (numC_Trans)
+    # temporal alignment
+    warp_mode: WarpMode = "bilinear"
+    # voxel side
+    voxel_channels: int = Field(32, ge=1)  # C
+    representation: Representation = "e4a"
+    observer: bool = True
+    forecaster: ForecasterMode = "conditional"
+    refiner: bool = True
+    downsample_layers: int = Field(3, ge=1, le=4)
+    window_size: int = Field(7, ge=1)
+    channels_per_head: int = Field(32, ge=1)
+    height_kernel_size: int = Field(3, ge=1)
+    in_proj_kernel_size: int = Field(3, ge=1)
+    # OCFNet voxel part (architecture=ocfnet)
+    ocfnet_channels: int = Field(96, ge=1)
+    ocfnet_fpn_channels: int = Field(192, ge=1)
+    # time
+    past_frames: int = Field(3, ge=1)
+    future_frames: int = Field(4, ge=1)
+    num_classes: int = Field(2, ge=2, le=3)
+
+    @property
+    def output_frames(self) -> int:
+        """Slots predicted: t-1, t, then the future frames (official n_future_frames_plus)."""
+        return self.future_frames + 2
+
+    @property
+    def depth_bins(self) -> int:
+        return int(math.floor((self.depth_stop - self.depth_start) / self.depth_step + 1e-6))
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ModelConfig:
+        if self.depth_bins < 1:
+            raise ValueError("depth_stop must exceed depth_start by at least one depth_step")
+        if self.past_frames < 2:
+            raise ValueError("past_frames must be >= 2 (slot t-1 is predicted from history)")
+        if self.architecture == "occprophet":
+            for level in range(self.downsample_layers):
+                width = self.voxel_channels * 2 ** (self.downsample_layers - level)
+                if width % self.channels_per_head:
+                    raise ValueError(
+                        f"voxel width {width} at TAF level {level} is not divisible by "
+                        f"channels_per_head {self.channels_per_head}")
+        return self
+
+
+class DataConfig(_Strict):
+    dataset: Literal["synthetic", "nuscenes", "lyft"] = "synthetic"
+    root: str | None = None  # dataset root for the real readers
+    task: Task = "inflated-gmo"
+    frame_rate_hz: float = Field(2.0, gt=0)  # nuScenes key frames 2 Hz, Lyft 5 Hz
+    train_sequences: int = Field(23930, ge=1)
+    val_sequences: int = Field(5119, ge=1)
+    num_workers: int = Field(2, ge=0)
+    seed: int = 0
+
+
+class TrainConfig(_Strict):
+    """The official schedule: AdamW, backbone lr x0.1, 500-iter warm-up from 1/3, cosine."""
+
+    batch_size: int = Field(1, ge=1)  # per worker
+    lr: float = Field(3e-4, gt=0)
+    weight_decay: float = Field(0.01, ge=0)
+    backbone_lr_mult: float = Field(0.1, ge=0)
+    warmup_iters: int = Field(500, ge=0)
+    warmup_ratio: float = Field(1 / 3, gt=0, le=1)
+    min_lr_ratio: float = Field(1e-3, ge=0, le=1)
+    epochs: int = Field(24, ge=1)
+    max_steps: int | None = Field(None, ge=1)
+    grad_clip: float = Field(35.0, gt=0)
+    precision: Precision = "fp32"
+    seed: int = 2
+
+
+class Config(_Strict):
+    preset: str = "custom"
+    grid: GridConfig = GridConfig()
+    cameras: CameraConfig = CameraConfig()
+    model: ModelConfig = ModelConfig()
+    loss: LossConfig = LossConfig()
+    data: DataConfig = DataConfig()
+    train: TrainConfig = TrainConfig()
+
+    @model_validator(mode="after")
+    def _cross_checks(self) -> Config:
+        want = TASK_CLASSES[self.data.task]
+        if self.model.num_classes != want:
+            raise ValueError(
+                f"model.num_classes={self.model.num_classes} but data.task={self.data.task!r} "
+                f"has {want} classes (free included)")
+        h, w = self.cameras.image_size
+        if h % 32 or w % 32:
+            raise ValueError(f"cameras.image_size {h}x{w} must be multiples of 32 (ResNet stride)")
+        if self.model.architecture == "ocfnet" and self.model.backbone != "r50":
+            # OCFNet is defined on ResNet50; other backbones would not be the baseline
+            raise ValueError("model.architecture='ocfnet' requires model.backbone='r50'")
+        return self
+
+    def to_flat_dict(self) -> dict[str, Any]:
+        """``{"model.backbone": "r18", ...}``: the form MLflow params and sweeps use."""
+        return flatten(self.model_dump(mode="json"))
+
+
+# --------------------------------------------------------------------------- presets & overrides
+
+def flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flatten(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+def list_presets() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
+
+
+def _read_preset(name: str, chain: tuple[str, ...] = ()) -> dict[str, Any]:
+    path = PRESET_DIR / f"{name}.yaml"
+    if not path.is_file():
+        hint = difflib.get_close_matches(name, list_presets(), n=1)
+        raise ConfigError(
+            f"unknown preset {name!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
+            + f"; available: {', '.join(list_presets())}")
+    if name in chain:
+        raise ConfigError(f"preset {name!r}: circular base chain {' -> '.join(chain + (name,))}")
+    try:
+        tree = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML: {err}") from err
+    if not isinstance(tree, dict):
+        raise ConfigError(f"{path}: top level must be a mapping")
+    base = tree.pop("base", None)
+    tree.pop("description", None)
+    if base is None:
+        return tree
+    return deep_merge(_read_preset(base, chain + (name,)), tree)
+
+
+def deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    merged = dict(base)
+    for key, value in top.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = deep_merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def preset_description(name: str) -> str:
+    tree = yaml.safe_load((PRESET_DIR / f"{name}.yaml").read_text()) or {}
+    return str(tree.get("description", "")).strip()
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"model.forecaster=linear"`` -> ``("model.forecaster", "linear")`` (value parsed as YAML)."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} must look like key=value, e.g. model.backbone=r18")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        value = raw
+    return key, value
+
+
+def _check_key(key: str) -> None:
+    """Fail early, naming the allowed keys, for a dotted key that does not exist."""
+    model: type[BaseModel] = Config
+    parts = key.split(".")
+    for depth, part in enumerate(parts):
+        fields = model.model_fields
+        if part not in fields:
+            where = ".".join(parts[:depth]) or "top level"
+            hint = difflib.get_close_matches(part, list(fields), n=1)
+            raise ConfigError(
+                f"unknown config key {key!r}: {where} has no {part!r}"
+                + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                + f"; allowed: {', '.join(fields)}")
+        annotation = fields[part].annotation
+        if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+            model = annotation
+        elif depth < len(parts) - 1:
+            raise ConfigError(f"config key {key!r}: {'.'.join(parts[:depth + 1])} is a value, not a group")
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        raise ConfigError(f"config key {key!r} is a group; set one of its fields: "
+                          f"{', '.join(annotation.model_fields)}")
+
+
+def _set_dotted(tree: dict[str, Any], key: str, value: Any) -> None:
+    node = tree
+    *parents, leaf = key.split(".")
+    for part in parents:
+        node = node.setdefault(part, {})
+    node[leaf] = value
+
+
+def _format_validation_error(err: ValidationError, source: str) -> str:
+    lines = [f"invalid configuration ({source}):"]
+    for item in err.errors():
+        key = ".".join(str(p) for p in item["loc"]) or "(config)"
+        msg = item["msg"]
+        if item["type"] == "extra_forbidden":
+            msg = "unknown key"
+        value = item.get("input")
+        shown = "" if item["type"] == "extra_forbidden" or isinstance(value, dict) else f" (got {value!r})"
+        lines.append(f"  {key}: {msg}{shown}")
+    return "\n".join(lines)
+
+
+def allowed_values(key: str) -> tuple[Any, ...] | None:
+    """The Literal choices of a dotted key, e.g. ``model.representation`` -> ('e4a','bev','tpv')."""
+    _check_key(key)
+    model: type[BaseModel] = Config
+    *parents, leaf = key.split(".")
+    for part in parents:
+        model = model.model_fields[part].annotation  # type: ignore[assignment]
+    args = get_args(model.model_fields[leaf].annotation)
+    return args or None
+
+
+def load_config(preset: str = "cpu-smoke", overrides: list[str] | dict[str, Any] | None = None) -> Config:
+    """Compose a preset with ``key=value`` overrides and validate the result."""
+    tree = _read_preset(preset)
+    tree["preset"] = preset
+    items = overrides.items() if isinstance(overrides, dict) else map(parse_override, overrides or [])
+    for key, value in items:
+        _check_key(key)
+        _set_dotted(tree, key, value)
+    try:
+        return Config.model_validate(tree)
+    except ValidationError as err:
+        raise ConfigError(_format_validation_error(err, f"preset {preset!r}")) from None

@@ -1,0 +1,93 @@
+"""The batch contract: the one interface between ``data/`` and ``model/``.
+
+A batch is a ``dict[str, Tensor]`` (plus a little metadata).  B = batch, S = 7 sequence frames
+(3 observed + 4 future at the dataset's key-frame rate), T = observed frames the network
+reads (the first T of S), N = cameras, (H, W) = network image size, (X, Y, Z) = label grid,
+(X', Y', Z') = feature grid (label grid / ``grid.feature_stride``).  Frame index T-1 is the
+present; every label and flow is expressed in the present frame's ego coordinates.
+
+==============  ==========================  =======  =============================================
+key             shape                       dtype    meaning
+==============  ==========================  =======  =============================================
+images          (B, T, N, 3, H, W)          float32  RGB, ImageNet mean/std normalised
+intrinsics      (B, T, N, 3, 3)             float32  pinhole K of the *original* image
+cam_to_ego      (B, T, N, 4, 4)             float32  camera -> ego frame of the same timestamp
+img_aug         (B, T, N, 3, 3)             float32  original pixel -> network pixel (resize/crop)
+ego_motion      (B, S, 4, 4)                float32  ego frame k -> frame k+1 (identity past the end)
+occupancy       (B, S, X, Y, Z)             uint8    0 free, 1 GMO, 2 GSO, 255 ignore
+flow            (B, S, 3, X', Y', Z')       float32  backward-centripetal flow, feature voxels
+flow_valid      (B, S, X', Y', Z')          bool     where ``flow`` is defined (GMO voxels)
+==============  ==========================  =======  =============================================
+
+Metadata (lists of length B): ``sequence_id`` (str), ``present_token`` (str), ``dataset`` (str).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..config import Config
+from .rig import surround_rig
+
+SEQUENCE_FRAMES = 7
+IMAGE_MEAN = (0.485, 0.456, 0.406)
+IMAGE_STD = (0.229, 0.224, 0.225)
+TENSOR_KEYS = ("images", "intrinsics", "cam_to_ego", "img_aug", "ego_motion", "occupancy",
+               "flow", "flow_valid")
+
+
+def sequence_frames(cfg: Config) -> int:
+    return cfg.model.past_frames + cfg.model.future_frames
+
+
+def random_batch(cfg: Config, batch_size: int = 1, device: str | torch.device = "cpu",
+                 seed: int = 0) -> dict:
+    """A contract-shaped batch with a real rig geometry and random content.
+
+    For profiling, latency measurement and unit tests: the geometry is the nuScenes-like rig
+    (so lifted points land in the grid), the ego drives forward at ~5 m/s, images and labels
+    are noise.  Works on the ``meta`` device (values are then undefined, shapes exact).
+    """
+    m, g = cfg.model, cfg.grid
+    b, t, s, n = batch_size, m.past_frames, sequence_frames(cfg), cfg.cameras.num_cameras
+    h, w = cfg.cameras.image_size
+    x, y, z = g.label_shape
+    fx, fy, fz = g.feature_shape
+    shapes = {
+        "images": ((b, t, n, 3, h, w), torch.float32),
+        "intrinsics": ((b, t, n, 3, 3), torch.float32),
+        "cam_to_ego": ((b, t, n, 4, 4), torch.float32),
+        "img_aug": ((b, t, n, 3, 3), torch.float32),
+        "ego_motion": ((b, s, 4, 4), torch.float32),
+        "occupancy": ((b, s, x, y, z), torch.uint8),
+        "flow": ((b, s, 3, fx, fy, fz), torch.float32),
+        "flow_valid": ((b, s, fx, fy, fz), torch.bool),
+    }
+    if torch.device(device).type == "meta":
+        batch = {key: torch.empty(shape, dtype=dt, device="meta") for key, (shape, dt) in shapes.items()}
+    else:
+        gen = torch.Generator().manual_seed(seed)
+        k, ext = surround_rig(cfg.cameras.names, (h, w))
+        step = torch.eye(4)
+        step[0, 3] = -5.0 / cfg.data.frame_rate_hz  # the world moves backwards as the ego drives on
+        cpu = {
+            "images": torch.randn(shapes["images"][0], generator=gen),
+            "intrinsics": torch.as_tensor(k, dtype=torch.float32).expand(b, t, n, 3, 3).clone(),
+            "cam_to_ego": torch.as_tensor(ext, dtype=torch.float32).expand(b, t, n, 4, 4).clone(),
+            "img_aug": torch.eye(3).expand(b, t, n, 3, 3).clone(),
+            "ego_motion": step.expand(b, s, 4, 4).clone(),
+            "occupancy": torch.randint(0, m.num_classes, shapes["occupancy"][0], generator=gen,
+                                       dtype=torch.uint8),
+            "flow": torch.randn(shapes["flow"][0], generator=gen),
+            "flow_valid": torch.rand(shapes["flow_valid"][0], generator=gen) < 0.1,
+        }
+        batch = {key: v.to(device) for key, v in cpu.items()}
+    batch.update(sequence_id=[f"random-{seed}-{i}" for i in range(b)],
+                 present_token=[f"random-{seed}-{i}-t" for i in range(b)],
+                 dataset=["random"] * b)
+    return batch
+
+
+def to_device(batch: dict, device: str | torch.device) -> dict:
+    return {k: (v.to(device, non_blocking=True) if torch.is_tensor(v) else v)
+            for k, v in batch.items()}

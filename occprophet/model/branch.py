@@ -1,0 +1,57 @@
+"""One unshared forecasting branch (occupancy or flow): Observer -> Forecaster -> Refiner.
+
+The official model builds two of these with identical architecture and separate weights; they
+share only the image side and F_motion.  Each component can be switched off for the paper's
+component ablation ("w/o All" = observer off, linear forecaster, refiner off).  The spatial
+representation (E4A by default; BEV/TPV styles later) is injected as a factory so the branch
+does not depend on any one of them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from torch import nn
+
+from .e4a import make_e4a_factory
+from .forecaster import Forecaster
+from .layers import ConvNormAct, fold_time
+
+#: representation_factory(in_channels, timesteps) -> module (B, T, Cin, ...) -> (B, T, C, ...)
+RepresentationFactory = Callable[[int, int], nn.Module]
+
+
+class ForecastBranch(nn.Module):
+    """F_motion (B, T, Cin, X, Y, Z) -> V (B, T', C, X, Y, Z).
+
+    observer on: O_obs = repr(Cin, T)(F_motion); off: a per-frame 1x1x1 conv+BN+ReLU (Cin -> C),
+    the official ``in_proj`` fallback.  F_future = Forecaster(O_obs).  refiner on:
+    V = repr(C, T+T')(cat_t[O_obs, F_future])[:, T:] (observed slots are discarded; with causal
+    temporal attention they never see the forecast slots anyway); off: V = F_future.
+    ``representation_factory=None`` means E4A with its paper defaults at width ``channels``.
+    """
+
+    def __init__(self, in_channels: int, channels: int, in_frames: int, out_frames: int,
+                 observer: bool = True, forecaster: str = "conditional", refiner: bool = True,
+                 representation_factory: RepresentationFactory | None = None) -> None:
+        super().__init__()
+        factory = representation_factory or make_e4a_factory(channels)
+        self.in_frames, self.out_frames = in_frames, out_frames
+        self.observer = (factory(in_channels, in_frames) if observer
+                         else ConvNormAct(in_channels, channels, kernel_size=1, dims=3))
+        self.observer_enabled = observer
+        self.forecaster = Forecaster(forecaster, channels, in_frames, out_frames)
+        self.refiner = factory(channels, in_frames + out_frames) if refiner else None
+
+    def forward(self, motion: torch.Tensor) -> torch.Tensor:
+        if self.observer_enabled:
+            obs = self.observer(motion)                                  # (B, T, C, X, Y, Z)
+        else:
+            frames, b, t = fold_time(motion)                             # (BT, Cin, X, Y, Z)
+            obs = self.observer(frames).view(b, t, -1, *frames.shape[2:])
+        future = self.forecaster(obs)                                    # (B, T', C, X, Y, Z)
+        if self.refiner is None:
+            return future
+        slots = torch.cat([obs, future], dim=1)                          # (B, T+T', C, ...)
+        return self.refiner(slots)[:, self.in_frames:]                   # (B, T', C, X, Y, Z)

@@ -1,0 +1,78 @@
+"""Small building blocks shared by every model part.
+
+``ConvNormAct`` is the plain-PyTorch stand-in for mmcv's ``ConvModule``: a bias-free conv, a
+BatchNorm (converted to SyncBatchNorm under DDP by the trainer, never here) and a ReLU, with
+kaiming-normal (fan_out) init.  Keeping it in one place means every conv in the model is
+initialised the same way.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+from torchvision.ops import DeformConv2d
+
+_CONV = {1: nn.Conv1d, 2: nn.Conv2d, 3: nn.Conv3d}
+_NORM = {1: nn.BatchNorm1d, 2: nn.BatchNorm2d, 3: nn.BatchNorm3d}
+
+
+class ConvNormAct(nn.Sequential):
+    """Conv(bias=False) -> BatchNorm -> ReLU for 1-, 2- or 3-D inputs."""
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int = 3,
+        stride: int = 1,
+        padding: int | None = None,
+        dims: int = 3,
+        act: bool = True,
+        groups: int = 1,
+        dilation: int = 1,
+    ) -> None:
+        if padding is None:
+            padding = dilation * (kernel_size // 2)
+        conv = _CONV[dims](
+            in_channels, out_channels, kernel_size, stride=stride, padding=padding,
+            groups=groups, dilation=dilation, bias=False,
+        )
+        nn.init.kaiming_normal_(conv.weight, mode="fan_out", nonlinearity="relu")
+        norm = _NORM[dims](out_channels)
+        layers: list[nn.Module] = [conv, norm]
+        if act:
+            layers.append(nn.ReLU(inplace=True))
+        super().__init__(*layers)
+
+
+def count_parameters(module: nn.Module, trainable_only: bool = True) -> int:
+    """Number of parameters (the paper's N_p counts trainable ones)."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
+
+
+def fold_time(x: torch.Tensor) -> tuple[torch.Tensor, int, int]:
+    """(B, T, ...) -> (B*T, ...), returning B and T to unfold later."""
+    b, t = x.shape[:2]
+    return x.reshape(b * t, *x.shape[2:]), b, t
+
+
+class DeformableConv2d(DeformConv2d):
+    """A deformable conv that predicts its own offsets (mmcv ``DeformConv2dPack``).
+
+    The offset conv is zero-initialised, so at init this equals a plain conv with the same
+    weight.  The deformable op always runs in fp32: torchvision has no bf16 kernel for it, and
+    under mixed precision upstream also keeps it in fp32.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int = 3,
+                 padding: int = 1, groups: int = 1, deform_groups: int = 1, bias: bool = False) -> None:
+        super().__init__(in_channels, out_channels, kernel_size, padding=padding, groups=groups,
+                         bias=bias)
+        self.offset = nn.Conv2d(in_channels, 2 * deform_groups * kernel_size * kernel_size,
+                                kernel_size, padding=padding)
+        nn.init.zeros_(self.offset.weight)
+        nn.init.zeros_(self.offset.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        offset = self.offset(x)                                   # (B, 2*k*k*dg, H, W)
+        return super().forward(x.float(), offset.float())         # (B, Cout, H, W), fp32

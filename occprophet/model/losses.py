@@ -1,0 +1,130 @@
+"""Training losses: class-weighted CE on the label grid + SmoothL1 flow on the feature grid.
+
+This is what the official code actually optimises (paper: "follows Cam4DOcc"):
+``L = 0.5 * CE_w(occupancy) + 0.05 * SmoothL1(flow)`` with class weights [1, 5, (5)].  No
+Lovasz / scal / depth terms (those are dead code upstream).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
+
+IGNORE_INDEX = 255
+
+
+def class_weights(num_classes: int, class_weight: float = 5.0,
+                  device: torch.device | str | None = None) -> torch.Tensor:
+    """[1, w, w, ...]: free space weight 1, every occupied class ``class_weight``."""
+    weight = torch.full((num_classes,), float(class_weight), device=device)
+    weight[0] = 1.0
+    return weight
+
+
+def _slot_ce_sum(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor,
+                 ignore_index: int) -> torch.Tensor:
+    """Sum of w[y] * CE over one slot, after upsampling (1, K, x, y, z) to the target grid."""
+    if logits.shape[-3:] != target.shape[-3:]:
+        logits = F.interpolate(logits, size=target.shape[-3:], mode="trilinear",
+                               align_corners=False)
+    return F.cross_entropy(logits.float(), target.long(), weight=weight,
+                           ignore_index=ignore_index, reduction="sum")
+
+
+def occupancy_loss(logits: torch.Tensor, target: torch.Tensor, class_weight: float = 5.0,
+                   ignore_index: int = IGNORE_INDEX, checkpoint_slots: bool = True) -> torch.Tensor:
+    """Weighted-mean CE of logits (B, T', K, x, y, z) against uint8 labels (B, T', X, Y, Z).
+
+    The logits are upsampled trilinearly (align_corners=False) to the label grid.  The result
+    equals ``F.cross_entropy(up, target, weight=[1, w, ...], ignore_index, reduction='mean')``,
+    i.e. sum(w_i l_i) / sum(w_i) over non-ignored voxels, except that it is 0 (with a graph)
+    instead of NaN when every voxel is ignored.
+
+    Memory: at paper size the upsampled logits are (B*6, K, 512, 512, 40).  We process one slot
+    at a time and (when grad is needed and ``checkpoint_slots``) recompute its upsampling and
+    log-softmax in backward, so at most one slot's full-size logits, log-probs and int64 labels
+    are alive at any moment instead of all of them.
+    """
+    b, t, k = logits.shape[:3]
+    if target.shape[:2] != (b, t):
+        raise ValueError(f"logits {tuple(logits.shape)} and target {tuple(target.shape)} "
+                         "disagree on (B, T')")
+    weight = class_weights(k, class_weight, device=logits.device)
+    flat_logits = logits.flatten(0, 1)                                   # (BT', K, x, y, z)
+    flat_target = target.flatten(0, 1)                                   # (BT', X, Y, Z)
+    use_ckpt = checkpoint_slots and torch.is_grad_enabled() and logits.requires_grad
+    numerator = logits.new_zeros((), dtype=torch.float32)
+    denominator = logits.new_zeros((), dtype=torch.float32)
+    for i in range(b * t):
+        slot_logits, slot_target = flat_logits[i:i + 1], flat_target[i:i + 1]
+        if use_ckpt:
+            numerator = numerator + checkpoint(_slot_ce_sum, slot_logits, slot_target, weight,
+                                               ignore_index, use_reentrant=False)
+        else:
+            numerator = numerator + _slot_ce_sum(slot_logits, slot_target, weight, ignore_index)
+        for c in range(k):                                               # sum of w[y] (no grad)
+            denominator = denominator + weight[c] * (slot_target == c).sum()
+    # den is 0 (then num is 0 too) or >= min(weight) > 0; clamp only avoids 0/0
+    return numerator / denominator.clamp_min(1e-12)
+
+
+def flow_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """SmoothL1 (beta=1) mean over valid voxels and all 3 components.
+
+    pred/target (B, T', 3, x, y, z), valid bool (B, T', x, y, z).  Invalid target values (e.g.
+    the 255 fill, or NaN) are replaced before the loss so they cannot leak NaN gradients.  With
+    no valid voxel the loss is an exact 0 that still carries a graph (so DDP sees every param).
+    Masking by multiplication keeps shapes static (meta-device friendly).
+    """
+    mask = valid[:, :, None].expand_as(pred)                             # (B, T', 3, x, y, z)
+    target = torch.where(mask, target.to(pred.dtype), torch.zeros((), dtype=pred.dtype,
+                                                                  device=pred.device))
+    per_elem = F.smooth_l1_loss(pred, target, reduction="none", beta=1.0)
+    per_elem = torch.where(mask, per_elem, torch.zeros((), dtype=per_elem.dtype,
+                                                       device=per_elem.device))
+    count = mask.sum().clamp_min(1)
+    return per_elem.sum() / count
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """Loss factors; defaults are the official effective ones (0.5 CE, 0.5*0.1 SmoothL1)."""
+
+    occupancy: float = 0.5
+    flow: float = 0.05
+    class_weight: float = 5.0
+    ignore_index: int = IGNORE_INDEX
+
+
+def flow_validity(flow_target: torch.Tensor, ignore_value: float = IGNORE_INDEX) -> torch.Tensor:
+    """Official rule: a voxel is supervised when none of its 3 flow components is the fill."""
+    return (flow_target != ignore_value).all(dim=2)
+
+
+def total_loss(outputs: Mapping[str, torch.Tensor], batch: Mapping[str, torch.Tensor],
+               weights: LossWeights = LossWeights()) -> dict[str, torch.Tensor]:
+    """Weighted sum of both losses over all T' output slots.
+
+    outputs: ``occupancy`` logits (B, T', K, x, y, z) and optionally ``flow`` (B, T', 3, x, y, z).
+    batch: ``occupancy`` uint8 (B, S, X, Y, Z) and ``flow`` (B, S, 3, x, y, z) over the whole
+    sequence; the last T' frames are the targets (official ``gt[:, -T':]``).  The flow validity
+    mask is ``batch['flow_valid']`` (B, S, x, y, z) when present, otherwise derived from the 255
+    fill.  Returns {"loss", "loss_occupancy", "loss_flow"} (the parts already weighted).
+    """
+    occ = outputs["occupancy"]
+    slots = occ.shape[1]
+    loss_occ = weights.occupancy * occupancy_loss(
+        occ, batch["occupancy"][:, -slots:], weights.class_weight, weights.ignore_index)
+    flow = outputs.get("flow")
+    if flow is None or "flow" not in batch:
+        loss_flow = occ.new_zeros((), dtype=torch.float32)
+    else:
+        flow_target = batch["flow"][:, -slots:]
+        valid = batch.get("flow_valid")
+        valid = flow_validity(flow_target) if valid is None else valid[:, -slots:].bool()
+        loss_flow = weights.flow * flow_loss(flow, flow_target, valid)
+    return {"loss": loss_occ + loss_flow, "loss_occupancy": loss_occ, "loss_flow": loss_flow}

@@ -1,0 +1,133 @@
+"""OccProphet (Chen et al., ICLR 2025) and the Cam4DOcc OCFNet baseline on one image side.
+
+Both models share the camera path: a ResNet + SECOND-FPN image encoder, a BEVDepth-style depth
+net with LSS lifting and sum voxel pooling into each frame's own ego grid, a backward warp of
+the past frames into the present frame, and six ego-motion pose channels.  They differ in the
+voxel part, which turns that 4-D feature ``F_motion`` into future occupancy and flow:
+
+* OccProphet: two unshared branches (occupancy, flow) of Observer -> Forecaster -> Refiner,
+  each followed by its head (``DualBranchPredictor``).
+* OCFNet: 3-D ResNet encoder, per-level predictor blocks, 3-D FPN and multi-level heads
+  (``OCFNetForecaster``).
+
+Use :func:`build_model` (one public builder); variants are config fields, not subclasses.
+"""
+
+from __future__ import annotations
+
+import contextlib
+
+import torch
+from torch import nn
+
+from ..config import Config, ModelConfig
+from ..geometry import past_to_present, pose_channels, warp_to_present
+from .branch import ForecastBranch
+from .heads import FlowHead, OccupancyHead
+from .image_encoder import ImageEncoder
+from .lift import LiftSplat
+from .losses import LossWeights, total_loss
+from .ocfnet import OCFNetForecaster
+from .variants import representation_factory
+
+POSE_CHANNELS = 6
+_AUTOCAST_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+class DualBranchPredictor(nn.Module):
+    """OccProphet's voxel part: F_motion -> {occupancy logits, flow} on the feature grid."""
+
+    def __init__(self, m: ModelConfig, in_channels: int, feature_shape: tuple[int, int, int]) -> None:
+        super().__init__()
+        factory = representation_factory(m, feature_shape)
+
+        def branch() -> ForecastBranch:
+            return ForecastBranch(in_channels, m.voxel_channels, m.past_frames, m.output_frames,
+                                  observer=m.observer, forecaster=m.forecaster, refiner=m.refiner,
+                                  representation_factory=factory)
+
+        self.occupancy_branch, self.flow_branch = branch(), branch()
+        self.occupancy_head = OccupancyHead(m.voxel_channels, m.num_classes)
+        self.flow_head = FlowHead(m.voxel_channels)
+
+    def forward(self, motion: torch.Tensor) -> dict[str, torch.Tensor]:
+        occ = self.occupancy_head(self.occupancy_branch(motion))  # (B, T', K, X, Y, Z)
+        flow = self.flow_head(self.flow_branch(motion))            # (B, T', 3, X, Y, Z)
+        return {"occupancy": occ, "flow": flow}
+
+
+class OccupancyForecaster(nn.Module):
+    """Surround-camera video (3 frames) -> occupancy logits and flow for T' slots.
+
+    ``forward(batch)`` reads the batch contract (``occprophet.data.batch``) and returns
+    ``{"occupancy": (B, T', K, X', Y', Z') logits, "flow": (B, T', 3, X', Y', Z')}`` at the
+    feature grid; slot 1 is the present, slots 2.. the future frames.
+    """
+
+    def __init__(self, cfg: Config) -> None:
+        super().__init__()
+        m, g = cfg.model, cfg.grid
+        self.past_frames = m.past_frames
+        self.grid_lower, self.voxel_size = g.lower, (g.feature_voxel,) * 3
+        self.warp_mode = m.warp_mode
+        self.loss_weights = LossWeights(cfg.loss.occupancy_weight, cfg.loss.flow_weight,
+                                        cfg.loss.class_weight)
+        #: autocast dtype of the 2-D part (voxel modules, heads and losses stay fp32, as upstream)
+        self.image_autocast = _AUTOCAST_DTYPES.get(cfg.train.precision)
+
+        self.image_encoder = ImageEncoder(m.backbone, m.fpn_channels, m.image_stride, m.pretrained)
+        self.lift = LiftSplat(
+            self.image_encoder.out_channels, m.depth_mid_channels, m.lift_channels,
+            m.depth_start, m.depth_stop, m.depth_step, cfg.cameras.image_size, m.image_stride,
+            g.lower, self.voxel_size, g.feature_shape)
+        motion_channels = m.lift_channels + POSE_CHANNELS
+        if m.architecture == "occprophet":
+            self.voxel_net = DualBranchPredictor(m, motion_channels, g.feature_shape)
+        else:
+            self.voxel_net = OCFNetForecaster(
+                motion_channels, m.past_frames, m.output_frames, m.num_classes,
+                channels=m.ocfnet_channels, fpn_channels=m.ocfnet_fpn_channels)
+
+    def forward(self, batch: dict) -> dict[str, torch.Tensor]:
+        images = batch["images"][:, : self.past_frames]                # (B, T, N, 3, H, W)
+        b, t, n = images.shape[:3]
+        geometry = [batch[k][:, :t] for k in ("intrinsics", "cam_to_ego", "img_aug")]
+
+        with self._image_autocast(images):
+            feats = self.image_encoder(images.flatten(0, 2))            # (BTN, Cf, h, w)
+            feats = feats.unflatten(0, (b, t, n))                       # (B, T, N, Cf, h, w)
+            voxels = self.lift(feats, *geometry)                        # (B, T, C, X, Y, Z)
+        voxels = voxels.float()
+
+        # past frames into the present frame, then the motion cue as extra channels
+        ego_motion = batch["ego_motion"].float()                        # (B, S, 4, 4)
+        if self.warp_mode != "off":
+            voxels = warp_to_present(voxels, past_to_present(ego_motion, t),
+                                     self.grid_lower, self.voxel_size, self.warp_mode)
+        pose = pose_channels(ego_motion, t)                             # (B, T, 6)
+        pose = pose[..., None, None, None].expand(*pose.shape, *voxels.shape[-3:])
+        motion = torch.cat([voxels, pose], dim=2)                       # (B, T, C+6, X, Y, Z)
+        return self.voxel_net(motion)
+
+    def loss(self, outputs: dict[str, torch.Tensor], batch: dict) -> dict[str, torch.Tensor]:
+        return total_loss(outputs, batch, self.loss_weights)
+
+    def _image_autocast(self, like: torch.Tensor):
+        if self.image_autocast is None or like.device.type == "meta":
+            return contextlib.nullcontext()
+        return torch.autocast(like.device.type, dtype=self.image_autocast)
+
+    def parameter_groups(self, lr: float, backbone_lr_mult: float, weight_decay: float) -> list[dict]:
+        """AdamW groups: the ResNet trunk at ``lr * backbone_lr_mult`` (official x0.1), rest at lr."""
+        trunk = [p for p in self.image_encoder.trunk.parameters() if p.requires_grad]
+        trunk_ids = {id(p) for p in trunk}
+        rest = [p for p in self.parameters() if p.requires_grad and id(p) not in trunk_ids]
+        return [
+            {"params": trunk, "lr": lr * backbone_lr_mult, "weight_decay": weight_decay, "name": "backbone"},
+            {"params": rest, "lr": lr, "weight_decay": weight_decay, "name": "rest"},
+        ]
+
+
+def build_model(cfg: Config) -> OccupancyForecaster:
+    """The one public model builder: OccProphet or OCFNet, per ``cfg.model``."""
+    return OccupancyForecaster(cfg)

@@ -1,0 +1,62 @@
+"""Tripling-Attention Fusion (paper Sec. 3.2.2, Eq. 1-4).
+
+A 4-D feature is squeezed into three cheap views -- one scene vector, a BEV map and a height
+profile per frame -- each view is mixed over time by its own causal temporal attention, and the
+three are broadcast-summed back to a full (X, Y, Z) volume.  The output is therefore
+rank-structured (BEV[x, y] + height[z] + scene); with ``residual=False`` (all official configs)
+it *replaces* the input at that decoder level.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .attention import SwinBlock, TemporalAttention
+from .layers import ConvNormAct
+
+
+class TriplingAttentionFusion(nn.Module):
+    """TAF on U (B, T, E, X, Y, Z) -> (B, T, E, X, Y, Z).
+
+    Scene and height branches use BatchNorm on per-frame vectors, so training needs B*T >= 2.
+    """
+
+    def __init__(self, embed_dims: int, num_heads: int, timesteps: int, window_size: int = 7,
+                 height_kernel_size: int = 3, residual: bool = False) -> None:
+        super().__init__()
+        self.residual = residual
+        self.scene_proj = ConvNormAct(embed_dims, embed_dims, kernel_size=1, dims=3)
+        self.bev_block = SwinBlock(embed_dims, num_heads, window_size)
+        self.height_proj = ConvNormAct(embed_dims, embed_dims, kernel_size=height_kernel_size,
+                                       dims=1)
+        self.ta_scene = TemporalAttention(embed_dims, num_heads, timesteps)
+        self.ta_bev = TemporalAttention(embed_dims, num_heads, timesteps)
+        self.ta_height = TemporalAttention(embed_dims, num_heads, timesteps)
+
+    def forward(self, u: torch.Tensor) -> torch.Tensor:
+        b, t, e, x, y, z = u.shape
+        frames = u.reshape(b * t, e, x, y, z)                                # (BT, E, X, Y, Z)
+
+        # scene: GAP3D -> 1x1x1 conv+BN+ReLU -> TA over T
+        scene = self.scene_proj(frames.mean(dim=(2, 3, 4), keepdim=True))   # (BT, E, 1, 1, 1)
+        scene = self.ta_scene(scene.view(b, t, e))                           # (B, T, E)
+
+        # BEV: mean over Z -> Swin block on (X, Y) tokens -> TA per BEV cell over T
+        bev = frames.mean(dim=4).permute(0, 2, 3, 1)                         # (BT, X, Y, E)
+        bev = self.bev_block(bev)                                            # (BT, X, Y, E)
+        bev = bev.view(b, t, x, y, e).permute(0, 2, 3, 1, 4)                 # (B, X, Y, T, E)
+        bev = self.ta_bev(bev)                                               # (B, X, Y, T, E)
+
+        # height: mean over X, Y -> Conv1d over Z -> TA per z over T
+        height = self.height_proj(frames.mean(dim=(2, 3)))                   # (BT, E, Z)
+        height = height.view(b, t, e, z).permute(0, 3, 1, 2)                 # (B, Z, T, E)
+        height = self.ta_height(height)                                      # (B, Z, T, E)
+
+        # broadcast sum: BEV[x, y] + scene + height[z]
+        out = (bev.permute(0, 3, 4, 1, 2)[..., None]                         # (B, T, E, X, Y, 1)
+               + scene[:, :, :, None, None, None]                            # (B, T, E, 1, 1, 1)
+               + height.permute(0, 2, 3, 1)[:, :, :, None, None, :])         # (B, T, E, 1, 1, Z)
+        if self.residual:
+            out = out + u
+        return out                                                           # (B, T, E, X, Y, Z)

@@ -1,0 +1,47 @@
+"""The variants the paper's ablation tables sweep, as data.
+
+``COMPONENT_VARIANTS`` names the rows of the component table as config overrides;
+``REPRESENTATIONS`` maps ``model.representation`` to the module family used for the Observer and
+the Refiner.  Sweeps and tests refer to these names; nothing else spells them out.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from torch import nn
+
+from ..config import ModelConfig
+from .e4a import make_e4a_factory
+from .styles import make_bev_factory, make_tpv_factory
+
+#: paper Table "Effectiveness of each component" (R18); "no-all" = a single linear layer
+COMPONENT_VARIANTS: dict[str, dict[str, object]] = {
+    "full": {},
+    "no-observer": {"model.observer": False},
+    "no-forecaster": {"model.forecaster": "linear"},
+    "no-refiner": {"model.refiner": False},
+    "no-all": {"model.observer": False, "model.forecaster": "linear", "model.refiner": False},
+}
+
+#: paper Table "representation styles" (R18 + linear forecaster): bev / tpv / e4a
+REPRESENTATIONS: dict[str, Callable[..., Callable[[int, int], nn.Module]]] = {
+    "e4a": make_e4a_factory,
+    "bev": make_bev_factory,
+    "tpv": make_tpv_factory,
+}
+
+
+def representation_factory(m: ModelConfig, feature_shape: tuple[int, int, int],
+                           ) -> Callable[[int, int], nn.Module]:
+    """``factory(in_channels, timesteps)`` for the configured representation style.
+
+    The planar styles fold one grid axis into channels, so they need the feature grid shape;
+    E4A works at any size.
+    """
+    common = dict(embed_dims=m.voxel_channels, downsample_layers=m.downsample_layers,
+                  in_proj_kernel_size=m.in_proj_kernel_size, window_size=m.window_size,
+                  channels_per_head=m.channels_per_head, height_kernel_size=m.height_kernel_size)
+    if m.representation == "e4a":
+        return make_e4a_factory(**common)
+    return REPRESENTATIONS[m.representation](**common, feature_shape=feature_shape)

@@ -1,0 +1,116 @@
+"""The assembled models on the cpu-smoke preset: every variant trains, gradients reach every
+parameter, outputs follow the batch contract, results are reproducible."""
+
+import pytest
+import torch
+
+from occprophet.config import load_config
+from occprophet.data.batch import random_batch
+from occprophet.model import COMPONENT_VARIANTS, build_model
+from occprophet.train.optim import build_optimizer, build_scheduler, lr_factor
+
+VARIANTS = (
+    [pytest.param(dict(overrides), id=f"components-{name}")
+     for name, overrides in COMPONENT_VARIANTS.items()]
+    + [pytest.param({"model.representation": r}, id=f"repr-{r}") for r in ("bev", "tpv")]
+    + [pytest.param({"model.downsample_layers": n}, id=f"down-{n}") for n in (1, 2, 4)]
+    + [pytest.param({"model.forecaster": "conditional_ta"}, id="forecaster-ta")]
+    + [pytest.param({"model.backbone": b}, id=f"backbone-{b}") for b in ("r34", "r34-dcn-gc")]
+    + [pytest.param({"model.future_frames": 2}, id="future-2")]
+    + [pytest.param({"model.warp_mode": "nearest"}, id="warp-nearest")]
+    + [pytest.param({"model.architecture": "ocfnet", "model.backbone": "r50"}, id="ocfnet")]
+)
+
+
+def _step(cfg, batch):
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    model.train()
+    out = model(batch)
+    losses = model.loss(out, batch)
+    losses["loss"].backward()
+    return model, out, losses
+
+
+@pytest.mark.parametrize("overrides", VARIANTS)
+def test_variant_forward_backward(overrides):
+    cfg = load_config("cpu-smoke", overrides)
+    batch = random_batch(cfg, batch_size=1)
+    model, out, losses = _step(cfg, batch)
+    slots = cfg.model.output_frames
+    assert out["occupancy"].shape == (1, slots, cfg.model.num_classes, *cfg.grid.feature_shape)
+    assert out["flow"].shape == (1, slots, 3, *cfg.grid.feature_shape)
+    assert torch.isfinite(losses["loss"]) and losses["loss"] > 0
+    missing = [n for n, p in model.named_parameters() if p.requires_grad and p.grad is None]
+    assert not missing, f"parameters without gradient: {missing[:5]}"
+
+
+def test_gradient_reaches_every_trainable_parameter_nonzero():
+    """After one update (zero-initialised layers such as DCN offsets, context-block outputs and
+    the flow bias move off zero), every trainable parameter receives a non-zero gradient."""
+    cfg = load_config("cpu-smoke", {"model.backbone": "r34-dcn-gc"})
+    batch = random_batch(cfg, batch_size=2)
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    model.train()
+    optimizer = build_optimizer(model, cfg.train)
+    for _ in range(2):
+        optimizer.zero_grad()
+        model.loss(model(batch), batch)["loss"].backward()
+        if _ == 0:
+            optimizer.step()
+    dead = [n for n, p in model.named_parameters()
+            if p.requires_grad and (p.grad is None or p.grad.abs().sum() == 0)]
+    assert not dead, f"dead parameters: {dead}"
+    frozen = [n for n, p in model.named_parameters() if not p.requires_grad]
+    assert frozen and all(n.startswith("image_encoder.trunk.") for n in frozen)  # the stem only
+
+
+def test_same_seed_same_result_and_different_seed_differs():
+    cfg = load_config("cpu-smoke")
+    batch = random_batch(cfg, batch_size=1, seed=3)
+    _, out_a, loss_a = _step(cfg, batch)
+    _, out_b, loss_b = _step(cfg, batch)
+    assert torch.equal(out_a["occupancy"], out_b["occupancy"])
+    assert loss_a["loss"].item() == loss_b["loss"].item()
+    torch.manual_seed(1)
+    other = build_model(cfg)
+    assert not torch.equal(other(batch)["occupancy"], out_a["occupancy"])
+
+
+def test_warp_changes_past_frames_only_when_ego_moves():
+    cfg = load_config("cpu-smoke")
+    batch = random_batch(cfg, batch_size=1)
+    torch.manual_seed(0)
+    model = build_model(cfg).eval()
+    static = dict(batch, ego_motion=torch.eye(4).expand_as(batch["ego_motion"]).clone())
+    with torch.no_grad():
+        moving_out = model(batch)["occupancy"]
+        static_out = model(static)["occupancy"]
+    assert not torch.allclose(moving_out, static_out)
+
+
+def test_backbone_lr_groups_and_schedule():
+    cfg = load_config("cpu-smoke")
+    model = build_model(cfg)
+    optimizer = build_optimizer(model, cfg.train)
+    lrs = {g["name"]: g["lr"] for g in optimizer.param_groups}
+    assert lrs["backbone"] == pytest.approx(cfg.train.lr * cfg.train.backbone_lr_mult)
+    n_params = sum(len(g["params"]) for g in optimizer.param_groups)
+    assert n_params == sum(1 for p in model.parameters() if p.requires_grad)
+    t = load_config("paper-nuscenes").train
+    assert lr_factor(0, 1000, t) == pytest.approx(1 / 3)          # warm-up starts at 1/3
+    assert lr_factor(500, 1000, t) == pytest.approx(1.0)          # reaches base at iter 500
+    assert lr_factor(12 * 1000, 1000, t) == pytest.approx(0.5 * (1 + 1e-3))  # half-way cosine
+    assert lr_factor(24 * 1000, 1000, t) == pytest.approx(1e-3)   # ends at min_lr_ratio
+    scheduler = build_scheduler(optimizer, 10, cfg.train)
+    optimizer.step()
+    scheduler.step()
+    assert optimizer.param_groups[1]["lr"] == pytest.approx(cfg.train.lr * lr_factor(1, 10, cfg.train))
+
+
+def test_bf16_autocast_on_image_side_keeps_voxel_part_fp32():
+    cfg = load_config("cpu-smoke", {"train.precision": "bf16"})
+    batch = random_batch(cfg, batch_size=1)
+    model, out, losses = _step(cfg, batch)
+    assert out["occupancy"].dtype == torch.float32 and torch.isfinite(losses["loss"])
