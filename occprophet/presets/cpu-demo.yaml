@@ -1,6 +1,7 @@
 description: >
-  Small enough to train on 2 CPU cores in minutes, large enough to learn: 64x112 images, ResNet18,
-  a 51.2 m x 51.2 m x 6.4 m world with 0.8 m labels and 1.6 m features, C=16.
+  Small enough to train on 2 CPU cores in minutes, large enough to learn: 64x128 images, ResNet18,
+  a 51.2 m x 51.2 m x 6.4 m world with 0.8 m labels and 1.6 m features, C=8
+  (a train step takes ~1.4 s on one core).
 base: paper-nuscenes
 grid: {lower: [-25.6, -25.6, -2.0], upper: [25.6, 25.6, 4.4], label_voxel: 0.8, feature_stride: 2}
 cameras: {image_size: [64, 128]}
@@ -13,9 +14,9 @@ model:
   depth_step: 1.0
   depth_mid_channels: 32
   lift_channels: 16
-  voxel_channels: 16
+  voxel_channels: 8
   window_size: 4
-  channels_per_head: 16
+  channels_per_head: 8
   ocfnet_channels: 16
   ocfnet_fpn_channels: 48
 data: {dataset: synthetic, train_sequences: 2000, val_sequences: 100, num_workers: 1}
