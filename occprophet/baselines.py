@@ -22,6 +22,7 @@ from __future__ import annotations
 
 from typing import Any, Callable, Iterable
 
+import numpy as np
 import torch
 
 from .config import Config
@@ -90,6 +91,19 @@ def _static_world_from_batch(batch: dict, cfg: Config, present_prediction: torch
         raise ValueError("baseline 'static-world' needs a present-frame prediction (B, X, Y, Z): pass "
                          "present_prediction=... or set batch['present_prediction']")
     return static_world(present_prediction, cfg)
+
+
+@register_baseline("constant-velocity")
+def constant_velocity(batch: dict, cfg: Config, tracks=None, **_: Any) -> torch.Tensor:
+    """Ground-truth agent boxes extrapolated at their last velocity (synthetic world only)."""
+    if tracks is None:
+        raise ValueError("the constant-velocity baseline needs ground-truth box tracks, which only "
+                         "the synthetic world provides (data.dataset=synthetic)")
+    from .data.synthetic import constant_velocity_occupancy
+
+    present = batch["occupancy"][0, cfg.model.past_frames - 1].numpy()
+    labels = constant_velocity_occupancy(tracks, cfg, present_occupancy=present)
+    return torch.from_numpy(np.ascontiguousarray(labels))[None]
 
 
 def run_baseline(name: str, batch: dict, cfg: Config, **kwargs: Any) -> torch.Tensor:

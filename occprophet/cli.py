@@ -1,8 +1,9 @@
 """``occprophet <verb>``: every verb is a thin wiring of library functions.
 
-Verbs: ``presets`` (list named configs), ``config`` (print a resolved config), ``profile``
-(params / MACs / FLOPs, optionally measured latency and memory), ``demo`` (the quickstart main
-job: profile the paper configs, then train a few steps on the embedded synthetic world).
+Verbs: ``presets``, ``config``, ``profile`` (params / MACs / FLOPs, measured latency and
+memory), ``train`` (Ray Train + MLflow), ``evaluate`` (model or baseline, metric JSON),
+``data synth|bench|show`` (the synthetic world), ``mlflow-ui`` (the dashboard on loopback),
+``demo`` (the quickstart main job).
 """
 
 from __future__ import annotations
@@ -101,6 +102,132 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_run_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--workers", type=int, default=1, help="Ray Train workers (DDP processes)")
+    p.add_argument("--cpus-per-worker", type=float, default=1)
+    p.add_argument("--gpus-per-worker", type=float, default=0)
+    p.add_argument("--storage", default="outputs/ray", help="checkpoint root (shared by all nodes)")
+    p.add_argument("--name", default=None, help="run name; same storage + name resumes")
+    p.add_argument("--mlflow-uri", default=None, help="tracking URI (default sqlite:///<cwd>/mlflow.db)")
+    p.add_argument("--experiment", default="occprophet", help="MLflow experiment")
+    p.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS or local)")
+    p.add_argument("--max-failures", type=int, default=3, help="worker restarts from checkpoint")
+    length = p.add_mutually_exclusive_group()
+    length.add_argument("--max-steps", type=int, default=None)
+    length.add_argument("--epochs", type=int, default=None)
+
+
+def _run_spec(args: argparse.Namespace):
+    from .train.service import RunSpec
+
+    return RunSpec(name=args.name, workers=args.workers, cpus_per_worker=args.cpus_per_worker,
+                   gpus_per_worker=args.gpus_per_worker, storage=args.storage,
+                   tracking_uri=args.mlflow_uri, experiment=args.experiment, address=args.address,
+                   max_failures=args.max_failures)
+
+
+def _train_overrides(args: argparse.Namespace) -> list[str]:
+    extra = list(args.overrides)
+    if args.max_steps is not None:
+        extra.append(f"train.max_steps={args.max_steps}")
+    if args.epochs is not None:
+        extra += [f"train.epochs={args.epochs}", "train.max_steps=null"]
+    return extra
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from .train.service import format_summary, run_training
+
+    cfg = load_config(args.preset, _train_overrides(args))
+    summary = run_training(cfg, _run_spec(args))
+    print(format_summary(summary))
+    if args.json:
+        print(json.dumps(summary, indent=2, default=str))
+    return 1 if summary.get("error") else 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .evaluate import evaluate
+    from .metrics import format_table
+
+    model, device = None, args.device or "cpu"
+    if args.checkpoint or args.run_id:
+        from .train.runner import load_model
+
+        path = args.checkpoint or _download_best_checkpoint(args)
+        model, cfg, _meta = load_model(path, device)
+        if args.overrides or args.preset_given:
+            cfg = cfg.model_validate({**cfg.model_dump(mode="json"),
+                                      **_data_only(load_config(args.preset, args.overrides))})
+    else:
+        cfg = load_config(args.preset, args.overrides)
+    if model is None and args.baseline is None:
+        raise ValueError("evaluate needs --baseline NAME, --checkpoint PATH or --run-id ID")
+    result = evaluate(cfg, args.split, baseline=args.baseline, model=model, limit=args.limit,
+                      device=device, progress=_log)
+    if args.log_mlflow and args.run_id:
+        from mlflow import MlflowClient
+
+        from .tracking import resolve_tracking_uri
+        client = MlflowClient(resolve_tracking_uri(args.mlflow_uri))
+        for key, value in result["metrics"].items():
+            if isinstance(value, float) and value == value:  # NaN (empty class) is not logged
+                client.log_metric(args.run_id, f"eval/{args.split}/{key}", value)
+    if args.json:
+        print(json.dumps(result, indent=2))
+    else:
+        print(format_table(result["metrics"]))
+    return 0
+
+
+def _data_only(cfg) -> dict:
+    """The data group of a config: which split/world to score a checkpoint on."""
+    return {"data": cfg.data.model_dump(mode="json")}
+
+
+def _download_best_checkpoint(args: argparse.Namespace) -> str:
+    import mlflow
+
+    from .tracking import resolve_tracking_uri
+
+    uri = resolve_tracking_uri(args.mlflow_uri)
+    return mlflow.artifacts.download_artifacts(run_id=args.run_id, artifact_path="best_checkpoint",
+                                               tracking_uri=uri)
+
+
+def cmd_mlflow_ui(args: argparse.Namespace) -> int:
+    import subprocess
+
+    from .tracking import mlflow_ui_command, resolve_tracking_uri
+
+    command = mlflow_ui_command(resolve_tracking_uri(args.mlflow_uri), host=args.host, port=args.port)
+    _log("$ " + " ".join(command))
+    if args.print_only:
+        print(" ".join(command))
+        return 0
+    return subprocess.call(command)
+
+
+def cmd_data(args: argparse.Namespace) -> int:
+    cfg = load_config(args.preset, args.overrides)
+    if args.data_verb == "bench":
+        from .data.synthetic import bench
+        report = bench(cfg, n=args.sequences)
+        print(json.dumps(report) if args.json else
+              "\n".join(f"{k:28s} {v}" for k, v in report.items()))
+    elif args.data_verb == "synth":
+        from .data.export import export_synthetic
+        out = export_synthetic(cfg, args.out, sequences=args.sequences, split=args.split)
+        print(json.dumps(out, indent=2, default=str) if isinstance(out, dict) else out)
+    elif args.data_verb == "show":
+        from .data.synthetic import SyntheticDataset, show
+        dataset = SyntheticDataset(cfg, split=args.split, debug=True)
+        for index in args.index:
+            written = show(dataset[index], cfg, f"{args.out}/{args.split}-{index:05d}")
+            _log(f"sequence {index}: {written}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="occprophet", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="verb", required=True)
@@ -125,6 +252,51 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--forward-only", action="store_true", help="skip the train-step measurement")
     p.set_defaults(fn=cmd_profile)
 
+    p = sub.add_parser("train", help="train on Ray Train (DDP), tracked in MLflow")
+    _add_config_args(p, default="cpu-demo")
+    _add_run_args(p)
+    p.add_argument("--json", action="store_true", help="also print the summary as JSON")
+    p.set_defaults(fn=cmd_train)
+
+    p = sub.add_parser("evaluate", help="metric JSON of a checkpoint, an MLflow run or a baseline")
+    _add_config_args(p, default="cpu-demo")
+    source = p.add_mutually_exclusive_group()
+    source.add_argument("--checkpoint", help="checkpoint directory (full or weights-only)")
+    source.add_argument("--run-id", help="MLflow run id: evaluates its best_checkpoint artifact")
+    p.add_argument("--baseline", default=None, help="all-free, static-world, oracle-static-world, "
+                   "constant-velocity (with --checkpoint, static-world copies the model's present)")
+    p.add_argument("--split", default="val", choices=["train", "val"])
+    p.add_argument("--limit", type=int, default=None, help="first N sequences only")
+    p.add_argument("--device", default=None)
+    p.add_argument("--mlflow-uri", default=None)
+    p.add_argument("--log-mlflow", action="store_true", help="with --run-id: log the metrics to it")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(fn=cmd_evaluate)
+
+    p = sub.add_parser("data", help="the synthetic world: synth (write Cam4DOcc layout), bench, show")
+    data_sub = p.add_subparsers(dest="data_verb", required=True)
+    for verb, text in (("synth", "write N sequences in the Cam4DOcc on-disk layout"),
+                       ("bench", "sequences per second per worker"),
+                       ("show", "pictures of sequences (cameras, labels over 7 frames, flow)")):
+        q = data_sub.add_parser(verb, help=text)
+        _add_config_args(q, default="cpu-demo")
+        q.add_argument("--split", default="train", choices=["train", "val"])
+        if verb in ("synth", "show"):
+            q.add_argument("--out", required=True, help="output directory")
+        if verb == "show":
+            q.add_argument("--index", type=int, nargs="+", default=[0])
+        else:
+            q.add_argument("--sequences", type=int, default=20)
+        q.add_argument("--json", action="store_true")
+        q.set_defaults(fn=cmd_data)
+
+    p = sub.add_parser("mlflow-ui", help="open the MLflow dashboard on loopback")
+    p.add_argument("--mlflow-uri", default=None)
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=5000)
+    p.add_argument("--print-only", action="store_true", help="print the command, do not run it")
+    p.set_defaults(fn=cmd_mlflow_ui)
+
     p = sub.add_parser("demo", help="quickstart main job: profile + a short synthetic training")
     _add_config_args(p, default="cpu-demo")
     p.add_argument("--steps", type=int, default=20)
@@ -133,7 +305,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
     args = build_parser().parse_args(argv)
+    args.preset_given = "--preset" in argv
     try:
         return args.fn(args)
     except ConfigError as err:
@@ -142,6 +316,13 @@ def main(argv: list[str] | None = None) -> int:
     except (FileNotFoundError, ValueError) as err:
         print(f"occprophet: error: {err}", file=sys.stderr)
         return 2
+    except RuntimeError as err:  # CheckpointError, TrackingError: say what, not a traceback
+        from .tracking import TrackingError
+        from .train.runner import CheckpointError
+        if isinstance(err, (CheckpointError, TrackingError)):
+            print(f"occprophet: error: {err}", file=sys.stderr)
+            return 2
+        raise
 
 
 if __name__ == "__main__":

@@ -165,7 +165,7 @@ class DataConfig(_Strict):
     frame_rate_hz: float = Field(2.0, gt=0)  # nuScenes key frames 2 Hz, Lyft 5 Hz
     train_sequences: int = Field(23930, ge=1)
     val_sequences: int = Field(5119, ge=1)
-    num_workers: int = Field(2, ge=0)
+    num_workers: int = Field(2, ge=0)  # DataLoader worker processes per training worker
     seed: int = 0
 
 
@@ -184,6 +184,12 @@ class TrainConfig(_Strict):
     grad_clip: float = Field(35.0, gt=0)
     precision: Precision = "fp32"
     seed: int = 2
+    # loop behaviour
+    log_every: int = Field(10, ge=1)  # steps between progress lines / metric reports
+    val_every: int = Field(0, ge=0)  # steps between validations + checkpoints; 0 = once per epoch
+    val_limit: int | None = Field(None, ge=1)  # validate on the first N val sequences only
+    keep_checkpoints: int = Field(2, ge=1)  # best-by-~IoU_f checkpoints kept (the latest always is)
+    figures: bool = True  # forecast pictures at each validation
 
 
 class Config(_Strict):

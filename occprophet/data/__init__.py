@@ -1,0 +1,22 @@
+"""Data: the batch contract, the synthetic world, the Cam4DOcc readers, samplers."""
+
+from __future__ import annotations
+
+from torch.utils.data import Dataset
+
+from ..config import Config
+
+
+def build_dataset(cfg: Config, split: str) -> Dataset:
+    """The dataset ``cfg.data.dataset`` names, for ``split`` ("train" or "val")."""
+    if cfg.data.dataset == "synthetic":
+        from .synthetic import SyntheticDataset
+        return SyntheticDataset(cfg, split=split)
+    from .cam4docc import Cam4DOccDataset
+    return Cam4DOccDataset(cfg, split=split)
+
+
+def collate(samples: list[dict]) -> dict:
+    """Stack samples into the batch contract (metadata become lists)."""
+    from .synthetic import collate as _collate
+    return _collate(samples)

@@ -20,7 +20,7 @@ from .scene import AGENT_CLASSES, STATIC_CLASSES, Scene
 
 NEAR = 0.05  # metres (camera z) below which geometry is clipped
 SKY, GROUND = -1, -2  # hit codes; boxes are 0..M-1 (static) and M + k (agent k)
-_KEY_BITS = 20
+_KEY_BITS = 24
 _NO_HIT = np.iinfo(np.int64).max
 _EDGES = np.array([[0, 1], [1, 3], [3, 2], [2, 0], [4, 5], [5, 7], [7, 6], [6, 4],
                    [0, 4], [1, 5], [2, 6], [3, 7]])
@@ -91,27 +91,18 @@ def _rects(corners_cam: np.ndarray, k: np.ndarray, image_size) -> np.ndarray:
     return r.astype(np.int64)
 
 
-def _slab(o, d, c, e, cs, sn):
-    """Ray/oriented-box slab test. Returns (t_enter, t_exit, local origin, local dir)."""
-    dx = o - c
-    ox = cs * dx[:, 0] + sn * dx[:, 1]
-    oy = -sn * dx[:, 0] + cs * dx[:, 1]
-    oz = dx[:, 2]
-    lx = cs * d[:, 0] + sn * d[:, 1]
-    ly = -sn * d[:, 0] + cs * d[:, 1]
-    lz = d[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        ix, iy, iz = 1.0 / lx, 1.0 / ly, 1.0 / lz
-        ax, bx = (-e[:, 0] - ox) * ix, (e[:, 0] - ox) * ix
-        ay, by = (-e[:, 1] - oy) * iy, (e[:, 1] - oy) * iy
-        az, bz = (-e[:, 2] - oz) * iz, (e[:, 2] - oz) * iz
-        t_in = np.maximum(np.maximum(np.minimum(ax, bx), np.minimum(ay, by)), np.minimum(az, bz))
-        t_out = np.minimum(np.minimum(np.maximum(ax, bx), np.maximum(ay, by)), np.maximum(az, bz))
-    return t_in, t_out, (ox, oy, oz), (lx, ly, lz)
+def _check_level(cam_to_ego: np.ndarray, ego_poses: np.ndarray) -> None:
+    """The separable ray/box test below needs level cameras (camera y = -z) and flat ego poses."""
+    down = cam_to_ego[:, :3, 1]
+    if not np.allclose(down, [0, 0, -1], atol=1e-6):
+        raise ValueError("render: cameras must be level (camera y axis pointing straight down)")
+    if not np.allclose(ego_poses[:, 2, :3], [0, 0, 1], atol=1e-6):
+        raise ValueError("render: ego poses must be yaw-only (flat world)")
 
 
 def render(scene: Scene, intrinsics: np.ndarray, cam_to_ego: np.ndarray, image_size: tuple[int, int],
-           frames, far: float = 200.0, pair_budget: int = 1_500_000, noise: bool = True) -> dict:
+           frames, far: float = 200.0, pair_budget: int = 2_000_000, noise: bool = True,
+           max_rays: int = 1 << 21) -> dict:
     """Render ``frames`` of ``scene`` in the N cameras.
 
     Returns ``images`` (F, N, H, W, 3) float32 in [0, 1], ``depth`` (F, N, H, W) float32 metres
@@ -120,34 +111,58 @@ def render(scene: Scene, intrinsics: np.ndarray, cam_to_ego: np.ndarray, image_s
     ``agent_projected`` (F, K) int64 pixel counts per agent: pixels where the agent is the nearest
     hit / pixels whose ray hits the agent's box at all (so visible / projected is the fraction of
     the agent seen across all cameras, the nuScenes notion of visibility).
+
+    Cameras are level and boxes yaw-only, so in a box's frame a pixel ray's horizontal direction
+    depends only on the pixel column and its vertical one only on the row: the slab test splits
+    into an x/y interval per (box, column) and a z interval per (box, row), and each (ray, box)
+    pair costs two gathers, a max, a min and a compare.
     """
+    frames = list(frames)
+    n_cam = intrinsics.shape[0]
+    per_frame = n_cam * image_size[0] * image_size[1]
+    group = max(1, int(max_rays // max(per_frame, 1)))
+    if group >= len(frames):
+        return _render_views(scene, intrinsics, cam_to_ego, image_size, frames, far, pair_budget, noise)
+    parts = [_render_views(scene, intrinsics, cam_to_ego, image_size, frames[i:i + group], far,
+                           pair_budget, noise, noise_offset=i)
+             for i in range(0, len(frames), group)]
+    out = {k: np.concatenate([p[k] for p in parts]) for k in ("images", "depth", "hit",
+                                                              "agent_visible", "agent_projected")}
+    out["static_count"] = parts[0]["static_count"]
+    return out
+
+
+def _render_views(scene: Scene, intrinsics, cam_to_ego, image_size, frames, far, pair_budget,
+                  noise, noise_offset: int = 0) -> dict:
     frames = list(frames)
     h, w = image_size
     n_cam = intrinsics.shape[0]
+    n_f = len(frames)
     n_pix = h * w
-    n_view = len(frames) * n_cam
+    n_view = n_f * n_cam
     m_static = scene.static_boxes.shape[0]
     n_agents = scene.num_agents
     k64 = np.asarray(intrinsics, np.float64)
-    rays_cam = pixel_rays(k64, image_size)  # (N,P,3)
+    cam_to_ego = np.asarray(cam_to_ego, np.float64)
+    _check_level(cam_to_ego, scene.ego_poses[frames])
+    xtab = ((np.arange(w)[None] + 0.5 - k64[:, 0, 2, None]) / k64[:, 0, 0, None])  # (N,W)
+    ytab = ((np.arange(h)[None] + 0.5 - k64[:, 1, 2, None]) / k64[:, 1, 1, None])  # (N,H)
 
     # ---- views: camera -> world per (frame, camera)
-    cam_world = np.einsum("fij,njk->fnik", scene.ego_poses[frames], cam_to_ego)  # (F,N,4,4)
-    cam_world = cam_world.reshape(n_view, 4, 4)
-    rot = cam_world[:, :3, :3].astype(np.float32)
-    origins = cam_world[:, :3, 3].astype(np.float32)  # (V,3)
-    dirs = np.einsum("vij,vpj->vpi", rot, np.tile(rays_cam, (len(frames), 1, 1)))  # (V,P,3)
-    dirs = dirs.reshape(-1, 3)
+    cam_world = np.einsum("fij,njk->fnik", scene.ego_poses[frames], cam_to_ego).reshape(n_view, 4, 4)
+    right = cam_world[:, :3, 0]  # world direction of camera +x (horizontal)
+    fwd = cam_world[:, :3, 2]  # camera +z (horizontal)
+    origin = cam_world[:, :3, 3]
+    view_cam = np.tile(np.arange(n_cam), n_f)
 
-    # ---- all boxes of all frames, culled to per-view pixel rectangles
+    # ---- culling: per (view, box) pixel rectangle of the projected box
     all_boxes, all_codes, rect_list = [], [], []
     gid0 = 0
     for fi, f in enumerate(frames):
         boxes, codes = frame_boxes(scene, f)
-        corners = box_corners(boxes)  # (B,8,3)
         views = fi * n_cam + np.arange(n_cam)
-        cw = cam_world[views]  # (N,4,4)
-        rel = corners[None] - cw[:, None, None, :3, 3]  # (N,B,8,3)
+        cw = cam_world[views]
+        rel = box_corners(boxes)[None] - cw[:, None, None, :3, 3]  # (N,B,8,3)
         cam = np.einsum("nji,nbcj->nbci", cw[:, :3, :3], rel)  # world -> camera: R^T (p - o)
         r = _rects(cam, k64, image_size)  # (N,B,4)
         dist = np.linalg.norm(boxes[None, :, :2] - cw[:, None, :2, 3], axis=-1) - \
@@ -158,164 +173,288 @@ def render(scene: Scene, intrinsics: np.ndarray, cam_to_ego: np.ndarray, image_s
         all_boxes.append(boxes)
         all_codes.append(codes)
         gid0 += len(boxes)
-    boxes = np.concatenate(all_boxes) if all_boxes else np.zeros((0, 7))
-    codes = np.concatenate(all_codes) if all_codes else np.zeros(0, np.int64)
+    boxes = np.concatenate(all_boxes)
+    codes = np.concatenate(all_codes)
     gid_frame = np.concatenate([np.full(len(b), i) for i, b in enumerate(all_boxes)]).astype(np.int64)
-    rects = np.concatenate(rect_list) if rect_list else np.zeros((0, 6), np.int64)
-    centre = boxes[:, :3].astype(np.float32)
-    half = (boxes[:, 3:6] / 2).astype(np.float32)
-    cs = np.cos(boxes[:, 6]).astype(np.float32)
-    sn = np.sin(boxes[:, 6]).astype(np.float32)
+    rects = np.concatenate(rect_list).astype(np.int64)
+    r_view, r_gid = rects[:, 0], rects[:, 1]
+    u0, u1, v0, v1 = rects[:, 2], rects[:, 3], rects[:, 4], rects[:, 5]
+    r_cam = view_cam[r_view]
+    n_rect = len(rects)
 
+    # per-rect box-local camera geometry: o' = Rb^T (o - c); local dir = xn * a + b + (0, 0, -yn)
+    yaw = boxes[r_gid, 6]
+    cb, sb = np.cos(yaw), np.sin(yaw)
+
+    def to_local(vx, vy):
+        return cb * vx + sb * vy, -sb * vx + cb * vy
+
+    dx = origin[r_view] - boxes[r_gid, :3]
+    ox, oy = to_local(dx[:, 0], dx[:, 1])
+    oz = dx[:, 2]
+    ax_, ay_ = to_local(right[r_view, 0], right[r_view, 1])
+    bx_, by_ = to_local(fwd[r_view, 0], fwd[r_view, 1])
+    ex, ey, ez = (boxes[r_gid, 3:6] / 2).T
+
+    # columns: x/y slab interval
+    rw = u1 - u0
+    colstart = np.cumsum(rw) - rw
+    c_rect = np.repeat(np.arange(n_rect), rw)
+    c_px = u0[c_rect] + np.arange(len(c_rect)) - colstart[c_rect]
+    xn = xtab[r_cam[c_rect], c_px]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lx = xn * ax_[c_rect] + bx_[c_rect]
+        ly = xn * ay_[c_rect] + by_[c_rect]
+        t1 = (-ex[c_rect] - ox[c_rect]) / lx
+        t2 = (ex[c_rect] - ox[c_rect]) / lx
+        t3 = (-ey[c_rect] - oy[c_rect]) / ly
+        t4 = (ey[c_rect] - oy[c_rect]) / ly
+        c_in = np.maximum(np.minimum(t1, t2), np.minimum(t3, t4)).astype(np.float32)
+        c_out = np.minimum(np.maximum(t1, t2), np.maximum(t3, t4)).astype(np.float32)
+    c_ok = (c_in <= c_out) & (c_out > NEAR)
+    c_in[~c_ok] = np.inf
+    c_out[~c_ok] = -np.inf
+    # shrink each rect to its valid columns (they are contiguous: a convex footprint)
+    big = np.iinfo(np.int64).max
+    first = np.full(n_rect, big)
+    last = np.full(n_rect, -1)
+    np.minimum.at(first, c_rect[c_ok], c_px[c_ok])
+    np.maximum.at(last, c_rect[c_ok], c_px[c_ok])
+    lo_in = np.full(n_rect, np.inf, np.float32)
+    hi_out = np.full(n_rect, -np.inf, np.float32)
+    np.minimum.at(lo_in, c_rect, c_in)
+    np.maximum.at(hi_out, c_rect, c_out)
+    cu0 = np.where(last >= 0, first, u0)
+    cw_ = np.where(last >= 0, last + 1 - first, 0)
+
+    # rows: z slab interval (local z direction is -yn for a level camera)
+    rh = np.where(cw_ > 0, v1 - v0, 0)
+    rowstart = np.cumsum(rh) - rh
+    q_rect = np.repeat(np.arange(n_rect), rh)
+    q_py = v0[q_rect] + np.arange(len(q_rect)) - rowstart[q_rect]
+    lz = -ytab[r_cam[q_rect], q_py]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z1 = (-ez[q_rect] - oz[q_rect]) / lz
+        z2 = (ez[q_rect] - oz[q_rect]) / lz
+    q_in = np.minimum(z1, z2).astype(np.float32)
+    q_out = np.maximum(z1, z2).astype(np.float32)
+    q_ok = (q_in <= hi_out[q_rect]) & (q_out >= lo_in[q_rect]) & (q_out > NEAR) & (q_in <= q_out)
+    q_rect, q_py, q_in, q_out = q_rect[q_ok], q_py[q_ok], q_in[q_ok], q_out[q_ok]
+
+    # pairs: every valid row x every valid column of its rect, chunked
     best = np.full(n_view * n_pix, _NO_HIT, np.int64)
-    projected = np.zeros(len(boxes), np.int64)
-    counts = (rects[:, 3] - rects[:, 2]) * (rects[:, 5] - rects[:, 4])
-    csum = np.cumsum(counts)
+    projected = np.zeros(n_rect, np.int64)
+    q_n = cw_[q_rect]
+    q_ray = r_view[q_rect] * n_pix + q_py * w + cu0[q_rect]
+    q_col = colstart[q_rect] + (cu0 - u0)[q_rect]
+    csum = np.cumsum(q_n)
     start = 0
-    while start < len(rects):
+    while start < len(q_n):
         base = csum[start - 1] if start else 0
         stop = max(start + 1, int(np.searchsorted(csum, base + pair_budget, side="right")))
-        chunk = rects[start:stop]
-        n = counts[start:stop]
+        n = q_n[start:stop]
         total = int(n.sum())
-        rid = np.repeat(np.arange(len(chunk)), n)
-        local = np.arange(total) - np.repeat(np.cumsum(n) - n, n)
-        rw = (chunk[:, 3] - chunk[:, 2])[rid]
-        px = chunk[rid, 2] + local % rw
-        py = chunk[rid, 4] + local // rw
-        view = chunk[rid, 0]
-        gid = chunk[rid, 1]
-        ray = view * n_pix + py * w + px
-        t_in, t_out, _, _ = _slab(origins[view], dirs[ray], centre[gid], half[gid], cs[gid], sn[gid])
+        seg = np.repeat(np.cumsum(n) - n, n)
+        local = np.arange(total) - seg
+        col = np.repeat(q_col[start:stop], n) + local
+        t_in = np.maximum(c_in[col], np.repeat(q_in[start:stop], n))
+        t_out = np.minimum(c_out[col], np.repeat(q_out[start:stop], n))
         hit = (t_in <= t_out) & (t_in > NEAR)
-        ray, gid, t_in = ray[hit], gid[hit], t_in[hit]
-        key = (np.minimum(t_in * 1000.0, 2**40).astype(np.int64) << _KEY_BITS) | gid
+        ray = (np.repeat(q_ray[start:stop], n) + local)[hit]
+        col = col[hit]
+        key = (np.minimum(t_in[hit] * 1000.0, 2.0**38).astype(np.int64) << _KEY_BITS) | col
         np.minimum.at(best, ray, key)
-        projected += np.bincount(gid, minlength=len(boxes))
+        projected += np.bincount(c_rect[col], minlength=n_rect)
         start = stop
 
-    # ---- nearest hits: recompute exact geometry for the winning boxes
-    has_box = best != _NO_HIT
-    ray_b = np.nonzero(has_box)[0]
-    gid_b = (best[ray_b] & ((1 << _KEY_BITS) - 1)).astype(np.int64)
-    view_b = ray_b // n_pix
-    d_b = dirs[ray_b]
-    t_b, _, (ox, oy, oz), (lx, ly, lz) = _slab(origins[view_b], d_b, centre[gid_b], half[gid_b],
-                                              cs[gid_b], sn[gid_b])
+    # ---- nearest hits: exact geometry of the winning boxes
+    ray_b = np.nonzero(best != _NO_HIT)[0]
+    col_b = best[ray_b] & ((1 << _KEY_BITS) - 1)
+    rb = c_rect[col_b]
+    gid_b = r_gid[rb]
+    py_b = (ray_b % n_pix) // w
+    lz_b = -ytab[r_cam[rb], py_b]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z1 = (-ez[rb] - oz[rb]) / lz_b
+        z2 = (ez[rb] - oz[rb]) / lz_b
+    t_b = np.maximum(c_in[col_b].astype(np.float64), np.minimum(z1, z2))
+    xn_b = xn[col_b]
+    lpx = ox[rb] + t_b * (xn_b * ax_[rb] + bx_[rb])
+    lpy = oy[rb] + t_b * (xn_b * ay_[rb] + by_[rb])
+    lpz = oz[rb] + t_b * lz_b
     visible = np.bincount(gid_b, minlength=len(boxes))
+    proj_gid = np.bincount(r_gid, weights=projected, minlength=len(boxes)).astype(np.int64)
 
     depth = np.zeros(n_view * n_pix, np.float32)
     hit_code = np.full(n_view * n_pix, SKY, np.int32)
-    color = np.empty((n_view * n_pix, 3), np.float32)
     light = scene.light_dir.astype(np.float32)
     amb = np.float32(scene.ambient)
 
-    # ground
-    dz = dirs[:, 2]
-    oz_all = np.repeat(origins[:, 2], n_pix)
-    with np.errstate(divide="ignore"):
-        t_g = np.where(dz < -1e-6, -oz_all / dz, np.inf).astype(np.float32)
-    ground = (t_g < far) & ~has_box
-    g = np.nonzero(ground)[0]
-    tg = t_g[g]
-    o_g = origins[g // n_pix]
-    gx = o_g[:, 0] + tg * dirs[g, 0]
-    gy = o_g[:, 1] + tg * dirs[g, 1]
-    color[g] = _ground_albedo(scene, gx, gy) * (amb + (1 - amb) * max(float(light[2]), 0.0))
-    depth[g] = tg
-    hit_code[g] = GROUND
+    # sky everywhere first (gradient by elevation; per camera, the same in every frame)
+    norm_cam, mix = _sky_tables(xtab, ytab)
+    sky_cam = scene.sky_horizon + (scene.sky_zenith - scene.sky_horizon) * mix[..., None]  # (N,P,3)
+    color = np.tile(sky_cam.reshape(1, n_cam * n_pix, 3), (n_f, 1, 1)).reshape(-1, 3)
+    norm = np.tile(norm_cam.reshape(-1), n_f)
 
-    # boxes
-    px_l = ox + t_b * lx
-    py_l = oy + t_b * ly
-    pz_l = oz + t_b * lz
-    e = half[gid_b]
-    rel = np.stack([px_l / e[:, 0], py_l / e[:, 1], pz_l / e[:, 2]], axis=1)
+    # ground: world dir z = -yn, hit at t = o_z / yn on the rows below the horizon that are
+    # nearer than `far` (level rig: a row criterion); written block-wise, boxes overwrite it
+    yrow = ytab[view_cam]  # (V,H)
+    with np.errstate(divide="ignore"):
+        t_row = np.where(yrow > 1e-6, origin[:, 2, None] / yrow, np.inf)
+    rows = np.nonzero((t_row < far).all(axis=0))[0]
+    if len(rows):
+        r0 = int(rows[0])
+        tg = t_row[:, r0:, None].astype(np.float32)  # (V,Hr,1)
+        xb = xtab[view_cam][:, None, :].astype(np.float32)  # (V,1,W)
+        f32 = lambda a: a.astype(np.float32)[:, None, None]  # noqa: E731
+        gx = f32(origin[:, 0]) + tg * (xb * f32(right[:, 0]) + f32(fwd[:, 0]))
+        gy = f32(origin[:, 1]) + tg * (xb * f32(right[:, 1]) + f32(fwd[:, 1]))
+        gcol = _ground_albedo(scene, gx.reshape(-1), gy.reshape(-1))
+        gcol *= np.float32(amb + (1 - amb) * max(float(light[2]), 0.0))
+        color.reshape(n_view, h, w, 3)[:, r0:] = gcol.reshape(n_view, h - r0, w, 3)
+        depth.reshape(n_view, h, w)[:, r0:] = tg
+        hit_code.reshape(n_view, h, w)[:, r0:] = GROUND
+
+    # boxes: face normal from the dominant normalised local coordinate
+    e_b = np.stack([ex[rb], ey[rb], ez[rb]], axis=1)
+    rel = np.stack([lpx, lpy, lpz], axis=1) / e_b
     axis = np.argmax(np.abs(rel), axis=1)
-    sgn = np.sign(rel[np.arange(len(rel)), axis]).astype(np.float32)
-    n_loc = np.zeros((len(rel), 3), np.float32)
-    n_loc[np.arange(len(rel)), axis] = sgn
-    c_b, s_b = cs[gid_b], sn[gid_b]
-    nx = c_b * n_loc[:, 0] - s_b * n_loc[:, 1]
-    ny = s_b * n_loc[:, 0] + c_b * n_loc[:, 1]
+    idx = np.arange(len(rel))
+    sgn = np.sign(rel[idx, axis])
+    n_loc = np.zeros((len(rel), 3))
+    n_loc[idx, axis] = sgn
+    nx = cb[rb] * n_loc[:, 0] - sb[rb] * n_loc[:, 1]
+    ny = sb[rb] * n_loc[:, 0] + cb[rb] * n_loc[:, 1]
     lam = np.maximum(nx * light[0] + ny * light[1] + n_loc[:, 2] * light[2], 0.0)
     code_b = codes[gid_b]
-    albedo = _box_albedo(scene, code_b, m_static, (px_l, py_l, pz_l), e, axis, centre[gid_b, 2])
-    shade = amb + (1 - amb) * lam
-    shade = shade * (1.0 - 0.06 * (axis == 0))  # faces catch slightly different light
+    albedo = _box_albedo(scene, code_b, m_static, (lpx, lpy, lpz), e_b, axis, boxes[gid_b, 2])
+    shade = ((amb + (1 - amb) * lam) * (1.0 - 0.06 * (axis == 0))).astype(np.float32)
     color[ray_b] = albedo * shade[:, None]
     depth[ray_b] = t_b
     hit_code[ray_b] = code_b
 
-    # sky and haze
-    sky = hit_code == SKY
-    s_idx = np.nonzero(sky)[0]
-    ds = dirs[s_idx]
-    elev = ds[:, 2] / np.linalg.norm(ds, axis=1)
-    mix = np.clip(elev * 2.5, 0, 1)[:, None]
-    color[s_idx] = scene.sky_horizon * (1 - mix) + scene.sky_zenith * mix
-    solid = ~sky
-    dist = depth[solid] * np.linalg.norm(dirs[solid], axis=1)
-    fog = (1.0 - np.exp(-dist / scene.fog_distance))[:, None].astype(np.float32)
-    color[solid] = color[solid] * (1 - fog) + scene.sky_horizon * fog
+    # haze with distance, pixel noise
+    fog = (1.0 - np.exp(-(depth * norm) / np.float32(scene.fog_distance)))[:, None]
+    color += (scene.sky_horizon - color) * fog
     if noise and scene.noise_sigma > 0:
-        rng = np.random.default_rng(scene.noise_seed)
-        color += rng.standard_normal(color.shape, dtype=np.float32) * np.float32(scene.noise_sigma)
+        _add_noise(color.reshape(-1), scene.noise_seed + 7919 * noise_offset, np.float32(scene.noise_sigma))
     np.clip(color, 0.0, 1.0, out=color)
 
     # per-agent visibility statistics per frame
-    agent_visible = np.zeros((len(frames), n_agents), np.int64)
-    agent_projected = np.zeros((len(frames), n_agents), np.int64)
+    agent_visible = np.zeros((n_f, n_agents), np.int64)
+    agent_projected = np.zeros((n_f, n_agents), np.int64)
     is_agent = codes >= m_static
     ag = codes[is_agent] - m_static
     np.add.at(agent_visible, (gid_frame[is_agent], ag), visible[is_agent])
-    np.add.at(agent_projected, (gid_frame[is_agent], ag), projected[is_agent])
+    np.add.at(agent_projected, (gid_frame[is_agent], ag), proj_gid[is_agent])
 
-    f, nc = len(frames), n_cam
     return {
-        "images": color.reshape(f, nc, h, w, 3),
-        "depth": depth.reshape(f, nc, h, w),
-        "hit": hit_code.reshape(f, nc, h, w),
+        "images": color.reshape(n_f, n_cam, h, w, 3),
+        "depth": depth.reshape(n_f, n_cam, h, w),
+        "hit": hit_code.reshape(n_f, n_cam, h, w),
         "agent_visible": agent_visible,
         "agent_projected": agent_projected,
         "static_count": m_static,
     }
 
 
+_SKY_CACHE: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _sky_tables(xtab: np.ndarray, ytab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per camera pixel: ray length for unit depth (N, P) and sky gradient weight (N, P)."""
+    key = xtab.tobytes() + ytab.tobytes()
+    hit = _SKY_CACHE.get(key)
+    if hit is None:
+        n, w = xtab.shape
+        h = ytab.shape[1]
+        xg = np.broadcast_to(xtab[:, None, :], (n, h, w))
+        yg = np.broadcast_to(ytab[:, :, None], (n, h, w))
+        norm = np.sqrt(xg * xg + yg * yg + 1.0).astype(np.float32).reshape(n, h * w)
+        mix = np.clip(-yg.reshape(n, h * w) / norm * 2.5, 0, 1).astype(np.float32)
+        if len(_SKY_CACHE) > 8:
+            _SKY_CACHE.clear()
+        hit = _SKY_CACHE[key] = (norm, mix)
+    return hit
+
+
+_NOISE_BANK: dict[str, np.ndarray] = {}
+_BANK_SIZE = 1 << 21
+
+
+def _add_noise(flat: np.ndarray, seed: int, sigma: np.float32) -> None:
+    """Add N(0, sigma^2) pixel noise in place: windows of a fixed bank at offsets drawn from ``seed``."""
+    bank = _NOISE_BANK.get("bank")
+    if bank is None:
+        bank = np.random.default_rng(12345).standard_normal(2 * _BANK_SIZE, dtype=np.float32)
+        _NOISE_BANK["bank"] = bank
+    rng = np.random.default_rng(seed)
+    for start in range(0, flat.size, _BANK_SIZE):
+        n = min(_BANK_SIZE, flat.size - start)
+        o = int(rng.integers(0, _BANK_SIZE))
+        flat[start:start + n] += bank[o:o + n] * sigma
+
+
+def _fmod(v: np.ndarray, p: float) -> np.ndarray:
+    """v mod p in [0, p) (float32; faster than np.mod)."""
+    p = np.float32(p)
+    return v - np.floor(v * (np.float32(1.0) / p)) * p
+
+
+def _atan2_fast(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """float32 atan2 with ~1e-6 rad error (polynomial after octant reduction)."""
+    ax, ay = np.abs(x), np.abs(y)
+    a = np.minimum(ax, ay) / (np.maximum(ax, ay) + np.float32(1e-30))
+    s = a * a
+    r = np.float32(-0.01172120)
+    for c in (0.05265332, -0.11643287, 0.19354346, -0.33262347, 0.99997726):
+        r = r * s + np.float32(c)
+    r = r * a
+    r = np.where(ay > ax, np.float32(np.pi / 2) - r, r)
+    r = np.where(x < 0, np.float32(np.pi) - r, r)
+    return np.where(y < 0, -r, r)
+
+
+def _to_road_fast(road, x: np.ndarray, y: np.ndarray):
+    """float32 :meth:`Road.to_road` for textures."""
+    k = road.curvature
+    if abs(k) < 1e-9:
+        return x, y
+    r = np.float32(1.0 / k)
+    sgn = np.float32(1.0 if r > 0 else -1.0)
+    qy = y - r
+    s = r * _atan2_fast(x * sgn, -qy * sgn)
+    d = r - sgn * np.sqrt(x * x + qy * qy)
+    return s, d
+
+
 def _ground_albedo(scene: Scene, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Ground colour at world (x, y): terrain, sidewalk slabs, kerb, asphalt, lane markings."""
     road = scene.road
-    s, d = road.to_road(x, y)
-    s = s.astype(np.float32)
-    d = d.astype(np.float32)
-    edge = np.where(d < 0, road.edge(-1), road.edge(1)).astype(np.float32)
+    x = x.astype(np.float32, copy=False)
+    y = y.astype(np.float32, copy=False)
+    s, d = _to_road_fast(road, x, y)
     ad = np.abs(d)
-    out = np.empty((len(x), 3), np.float32)
-    on_road = ad < edge
-    on_walk = ~on_road & (ad < edge + road.sidewalk_width)
-    out[:] = scene.terrain
-    out[on_walk] = scene.sidewalk
-    # sidewalk slabs
-    slab = on_walk & ((np.mod(s, 2.0) < 0.06) | (np.mod(ad - edge, 1.5) < 0.05))
-    out[slab] *= 0.85
-    out[on_road] = scene.asphalt
-    tex = 1.0 + 0.04 * np.sin(0.9 * x + 0.3 * y) * np.sin(0.4 * x - 1.1 * y)
-    out *= tex[:, None].astype(np.float32)
-    lanes_w = road.lanes_per_direction * road.lane_width
-    white = np.float32([0.92, 0.92, 0.9])
-    # centre line (double yellow), lane dividers (dashed), edge lines (solid)
-    centre = ad < 0.25
-    centre &= np.abs(ad - 0.14) < 0.08
-    divider = np.zeros_like(centre)
-    for j in range(1, road.lanes_per_direction):
-        divider |= np.abs(ad - j * road.lane_width) < 0.08
-    divider &= np.mod(s, road.dashed_period) < road.dash_length
-    edge_line = np.abs(ad - lanes_w) < 0.1
-    # kerb stones
-    kerb = np.abs(ad - edge) < 0.15
-    out[divider | edge_line] = white
-    out[centre] = np.float32([0.9, 0.75, 0.15])
-    out[kerb] = np.float32([0.75, 0.74, 0.72])
-    return out
+    edge = np.where(d < 0, np.float32(road.edge(-1)), np.float32(road.edge(1)))
+    off = ad - edge  # < 0 on the road
+    lanes_w = np.float32(road.lanes_per_direction * road.lane_width)
+    # material ids: 0 terrain, 1 sidewalk, 2 slab joint, 3 asphalt, 4 white, 5 yellow, 6 kerb
+    mat = np.where(off < road.sidewalk_width, 1, 0).astype(np.uint8)
+    joint = (_fmod(s, 2.0) < 0.06) | (_fmod(off, 1.5) < 0.05)
+    mat[(mat == 1) & joint] = 2
+    mat[off < 0] = 3
+    lane = _fmod(ad, road.lane_width)
+    divider = (np.minimum(lane, road.lane_width - lane) < 0.08) & (ad > 1.0) & (ad < lanes_w - 1.0) & \
+        (_fmod(s, road.dashed_period) < road.dash_length)
+    mat[divider | (np.abs(ad - lanes_w) < 0.1)] = 4
+    mat[np.abs(ad - 0.14) < 0.08] = 5
+    mat[np.abs(off) < 0.15] = 6
+    palette = np.stack([scene.terrain, scene.sidewalk, scene.sidewalk * 0.85, scene.asphalt,
+                        np.float32([0.92, 0.92, 0.9]), np.float32([0.9, 0.75, 0.15]),
+                        np.float32([0.75, 0.74, 0.72])]).astype(np.float32)
+    tex = np.float32(1.0) + np.float32(0.04) * np.sin(np.float32(0.9) * x + np.float32(0.3) * y,
+                                                     dtype=np.float32)
+    return np.take(palette, mat, axis=0) * tex[:, None]
 
 
 def _box_albedo(scene: Scene, code, m_static, local, half, axis, centre_z) -> np.ndarray:

@@ -171,12 +171,15 @@ def _smoothstep(x: np.ndarray) -> np.ndarray:
 
 
 def generate_scene(rng: np.random.Generator, num_frames: int, dt: float, extent: float,
-                   name: str = "synthetic", present: int = 2, density: float = 1.0) -> Scene:
+                   name: str = "synthetic", present: int = 2, density: float = 1.0,
+                   focus: float | None = None) -> Scene:
     """Draw one scene.
 
     ``extent`` is the half-size (metres) of the region around the ego path that must be furnished
     (the label grid's half extent plus a margin for what the cameras see beyond it).
-    ``present`` is the present frame index (agents are spread around the ego's present position).
+    ``present`` is the present frame index; with ``focus`` (metres, e.g. the grid half extent)
+    half of the agents start within ``focus`` of the ego's present position along the road, the
+    rest anywhere in the furnished region (so small grids still see traffic).
     """
     times = np.arange(num_frames) * dt
 
@@ -217,7 +220,7 @@ def generate_scene(rng: np.random.Generator, num_frames: int, dt: float, extent:
     s_hi = float(max(ego_s.max(), 0.0) + extent)
 
     static, static_cls, static_col = _static_structure(rng, road, s_lo, s_hi, density)
-    agents = _agents(rng, road, times, s_lo, s_hi, ego_s, ego_d, ego_yaw, density)
+    agents = _agents(rng, road, times, s_lo, s_hi, ego_s, ego_d, ego_yaw, density, focus)
 
     # ---- appearance
     az = rng.uniform(0, 2 * math.pi)
@@ -232,10 +235,10 @@ def generate_scene(rng: np.random.Generator, num_frames: int, dt: float, extent:
         agent_color=agents["color"], agent_behaviour=agents["behaviour"],
         light_dir=light, ambient=float(rng.uniform(0.3, 0.5)),
         sky_horizon=np.clip(np.array([0.82, 0.86, 0.9], np.float32) + tint, 0, 1),
-        sky_zenith=np.clip(np.array([0.3, 0.5, 0.85], np.float32) + rng.uniform(-0.1, 0.1, 3).astype(np.float32), 0, 1),
+        sky_zenith=np.clip(np.float32([0.3, 0.5, 0.85]) + rng.uniform(-0.1, 0.1, 3), 0, 1).astype(np.float32),
         asphalt=np.full(3, rng.uniform(0.22, 0.36), np.float32) + np.float32([0, 0, 0.01]),
         sidewalk=np.clip(np.float32([0.62, 0.6, 0.57]) + tint, 0, 1),
-        terrain=np.clip(np.float32([0.33, 0.45, 0.22]) + rng.uniform(-0.05, 0.05, 3).astype(np.float32), 0, 1),
+        terrain=np.clip(np.float32([0.33, 0.45, 0.22]) + rng.uniform(-0.05, 0.05, 3), 0, 1).astype(np.float32),
         fog_distance=float(rng.uniform(90, 250)),
         noise_sigma=float(rng.uniform(0.005, 0.03)),
         noise_seed=int(rng.integers(2**31)),
@@ -309,7 +312,7 @@ def _static_structure(rng, road: Road, s_lo: float, s_hi: float, density: float)
         for i in range(n):
             add(s0 + i * 2.3, side * (road.edge(side) + 0.9), 0.5, 2.0, 0.5, 1.0, "barrier", orange)
         for i in range(int(rng.integers(0, 5))):
-            add(s0 - 2.0 - i * 2.0, side * (road.edge(side) - 0.4), 0.35, 0.4, 0.4, 0.7, "barrier",
+            add(s0 - 2.0 - i * 2.0, side * (road.edge(side) + 0.25), 0.35, 0.4, 0.4, 0.7, "barrier",
                 np.array([0.95, 0.4, 0.05]))
 
     if not boxes:
@@ -324,7 +327,7 @@ def _static_structure(rng, road: Road, s_lo: float, s_hi: float, density: float)
 
 # ------------------------------------------------------------------------------------ agents
 
-def _agents(rng, road: Road, times, s_lo, s_hi, ego_s, ego_d, ego_yaw, density):
+def _agents(rng, road: Road, times, s_lo, s_hi, ego_s, ego_d, ego_yaw, density, focus=None):
     S = len(times)
     length = s_hi - s_lo
     n_veh = rng.poisson(density * length / 100.0 * (4 + 3 * road.lanes_per_direction))
@@ -340,8 +343,11 @@ def _agents(rng, road: Road, times, s_lo, s_hi, ego_s, ego_d, ego_yaw, density):
     placed_r: list[float] = []
     out_boxes, out_alive, out_cls, out_col, out_beh = [], [], [], [], []
     for kind in kinds:
+        lo, hi = s_lo, s_hi
+        if focus is not None and rng.random() < 0.5:
+            lo, hi = max(s_lo, -focus), min(s_hi, focus)  # the present ego is at s = 0
         for _attempt in range(12):
-            track = _draw_agent(rng, kind, road, times, s_lo, s_hi)
+            track = _draw_agent(rng, kind, road, times, lo, hi)
             if track is None:
                 break
             boxes, alive, cls, behaviour = track
@@ -444,7 +450,8 @@ def _draw_agent(rng, kind, road: Road, times, s_lo, s_hi):
             d = np.clip(d, -road.edge(-1) - 0.5, road.edge(1) + 0.5)
             s = np.full(S, s0)
             yaw = -side * math.pi / 2 + rng.normal(0, 0.1)
-            return _road_boxes(road, s, d, h, l, w, 1, yaw), alive, AGENT_CLASSES.index("pedestrian"), behaviour
+            boxes = _road_boxes(road, s, d, h, l, w, 1, yaw)
+            return boxes, alive, AGENT_CLASSES.index("pedestrian"), behaviour
         d_walk = side * (edge + rng.uniform(0.9, max(1.0, road.sidewalk_width - 1.4)))
         if u < 0.45:
             behaviour = "stand"
@@ -513,7 +520,8 @@ def make_scene(boxes: np.ndarray, ego_poses: np.ndarray, dt: float = 0.5,
         static_boxes=static_boxes,
         static_class=np.zeros(m, np.int8) if static_class is None else np.asarray(static_class, np.int8),
         static_color=np.full((m, 3), 0.6, np.float32),
-        agent_boxes=boxes, agent_alive=np.ones(boxes.shape[:2], bool) if alive is None else np.asarray(alive, bool),
+        agent_boxes=boxes,
+        agent_alive=np.ones(boxes.shape[:2], bool) if alive is None else np.asarray(alive, bool),
         agent_class=np.zeros(k, np.int8) if agent_class is None else np.asarray(agent_class, np.int8),
         agent_color=np.full((k, 3), 0.8, np.float32), agent_behaviour=["constructed"] * k,
         noise_sigma=0.0)

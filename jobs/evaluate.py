@@ -1,0 +1,11 @@
+"""``ray job submit --working-dir . -- python jobs/evaluate.py --run-id ID --json``"""
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # the submitted working dir
+
+from occprophet.cli import main  # noqa: E402
+
+if __name__ == "__main__":
+    sys.exit(main(["evaluate", *sys.argv[1:]]))

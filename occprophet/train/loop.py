@@ -1,0 +1,172 @@
+"""What every Ray Train worker runs: restore, train, validate, checkpoint, report, track.
+
+``train_loop_per_worker`` is the function handed to ``TorchTrainer``.  Rank 0 owns the MLflow
+run (one run per training run, re-opened after a fault-tolerant restart or a ``--resume``);
+every rank takes part in DDP, validation merging and ``ray.train.report``.
+"""
+
+from __future__ import annotations
+
+import resource
+import sys
+import tempfile
+import time
+from typing import Any
+
+import ray.train
+import ray.train.torch
+import torch
+
+from ..config import Config
+from ..tracking import RunTracker
+from .runner import SCORE_METRIC, Stopwatch, TrainRunner
+
+
+def train_loop_per_worker(config: dict[str, Any]) -> None:
+    WorkerLoop(config).run()
+
+
+def _peak_memory_mb(device: torch.device) -> float:
+    if device.type == "cuda":
+        return torch.cuda.max_memory_allocated(device) / 2**20
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+class WorkerLoop:
+    def __init__(self, config: dict[str, Any]) -> None:
+        self.cfg = Config.model_validate(config["cfg"])
+        self.spec = config["run"]
+        torch.set_num_threads(max(int(self.spec.get("cpus_per_worker", 1)), 1))
+        context = ray.train.get_context()
+        self.rank, self.world_size = context.get_world_rank(), context.get_world_size()
+        self.device = ray.train.torch.get_device()
+        self.runner = TrainRunner(
+            self.cfg, self.device,
+            wrap=lambda m: ray.train.torch.prepare_model(
+                m, move_to_device=False, parallel_strategy_kwargs={"find_unused_parameters": False}))
+        self.tracker: RunTracker | None = None
+        self.resumed_from: int | None = None
+
+    # ------------------------------------------------------------------------------------
+
+    def run(self) -> None:
+        checkpoint = ray.train.get_checkpoint()
+        if checkpoint is not None:
+            with checkpoint.as_directory() as directory:
+                self.runner.restore(directory)
+            self.resumed_from = self.runner.state.step
+        if self.rank == 0:
+            self._start_tracking()
+        try:
+            self._train()
+        except BaseException:
+            if self.tracker is not None:
+                self.tracker.end("FAILED")
+            raise
+        if self.tracker is not None:
+            self.tracker.end("FINISHED")
+
+    def _start_tracking(self) -> None:
+        uri = self.spec.get("tracking_uri")
+        if not uri:
+            return
+        self.tracker = RunTracker(uri, experiment=self.spec.get("experiment", "occprophet"),
+                                  system_metrics=self.spec.get("system_metrics", True))
+        tags = {"occprophet.storage": self.spec.get("storage", ""),
+                "occprophet.workers": str(self.world_size)}
+        self.tracker.start(self.spec["name"], self.cfg, tags=tags,
+                           parent_run_id=self.spec.get("parent_run_id"))
+        self.tracker.log_config(self.cfg)
+        if self.resumed_from is None and self.spec.get("log_profile", True):
+            from ..profiling import profile
+            self.tracker.log_profile(profile(self.cfg))
+        if self.resumed_from is not None:
+            self.tracker.set_tags({"occprophet.resumed_from_step": str(self.resumed_from)})
+
+    def _say(self, msg: str) -> None:
+        if self.rank == 0:
+            print(f"[occprophet] {msg}", file=sys.stderr, flush=True)
+
+    # ------------------------------------------------------------------------------------
+
+    def _train(self) -> None:
+        r, t = self.runner, self.cfg.train
+        total = r.total_steps
+        if self.resumed_from is not None:
+            self._say(f"resumed from step {self.resumed_from}/{total}")
+        else:
+            self._say(f"training {self.cfg.preset}: {total} steps, {r.steps_per_epoch} steps/epoch, "
+                      f"{self.world_size} worker(s) on {self.device}")
+        watch, started = Stopwatch(), time.perf_counter()
+        first_step = r.state.step
+        while r.state.step < total:
+            t0 = time.perf_counter()
+            batch = r.next_batch()
+            t1 = time.perf_counter()
+            stats = r.train_step(batch)
+            watch.add(t1 - t0, time.perf_counter() - t0)
+            step = r.state.step
+            if step % t.log_every == 0 or step == total:
+                rates = watch.rates(t.batch_size, self.world_size)
+                done = step - first_step
+                eta = (time.perf_counter() - started) / max(done, 1) * (total - step)
+                metrics = {f"train/{k}": v for k, v in stats.items()}
+                metrics.update(rates)
+                metrics.update({"epoch": r.state.epoch, "step": step,
+                                "perf/peak_memory_mb": _peak_memory_mb(self.device)})
+                self._say(f"step {step}/{total}  loss {stats['loss']:.4f}  "
+                          f"lr {stats['lr']:.2e}  {rates.get('perf/step_time_s', 0):.2f} s/step  "
+                          f"data {100 * rates.get('perf/data_wait_fraction', 0):.0f}%  ETA {eta:.0f} s")
+                if self.tracker is not None:
+                    self.tracker.log_metrics(metrics, step)
+                if step % r.val_every != 0 and step != total:
+                    ray.train.report(metrics)
+                watch = Stopwatch()
+            if step % r.val_every == 0 or step == total:
+                self._validate_and_checkpoint(stats)
+        self._finish()
+
+    def _validate_and_checkpoint(self, stats: dict[str, float]) -> None:
+        r, t = self.runner, self.cfg.train
+        step = r.state.step
+        values, example = r.validate(keep_example=self.rank == 0 and t.figures)
+        score = values.get(SCORE_METRIC, float("nan"))
+        improved = score == score and score > r.state.best_score
+        if improved:
+            r.state.best_score, r.state.best_step = score, step
+        r.state.history.append({"step": step, **{k: v for k, v in values.items()
+                                                  if isinstance(v, float) and v == v}})
+        values.update({"step": step, "epoch": r.state.epoch})
+        if r.state.best_step >= 0:
+            values.update({"best/score": r.state.best_score, "best/step": r.state.best_step})
+        self._say(f"validation at step {step}: ~IoU_f GMO {score:.2f}  IoU_c "
+                  f"{values.get('val/iou_c/gmo', float('nan')):.2f}  IoU_f "
+                  f"{values.get('val/iou_f/gmo', float('nan')):.2f}  val loss {values['val/loss']:.4f}")
+        if improved and self.tracker is not None:  # weights only: what evaluation needs
+            with tempfile.TemporaryDirectory() as best:
+                r.save_weights(best, extra_meta={"metrics": {SCORE_METRIC: score}})
+                self.tracker.log_checkpoint(best, artifact_path="best_checkpoint")
+        if self.tracker is not None:
+            self.tracker.log_metrics(values, step)
+            if example is not None:
+                self._log_example(example, step)
+        with tempfile.TemporaryDirectory() as tmp:
+            r.save(tmp, extra_meta={"metrics": {k: v for k, v in values.items()
+                                                if isinstance(v, (int, float))}})
+            checkpoint = ray.train.Checkpoint.from_directory(tmp) if self.rank == 0 else None
+            ray.train.report({**{f"train/{k}": v for k, v in stats.items()}, **values},
+                             checkpoint=checkpoint, checkpoint_dir_name=f"checkpoint_step={step:07d}")
+
+    def _log_example(self, example: dict, step: int) -> None:
+        from ..viz import forecast_figure
+
+        slots = example["pred"].shape[0]
+        names = ["t-1", "t"] + [f"t+{k}" for k in range(1, slots - 1)]
+        fig = forecast_figure(example["pred"].numpy(), example["target"].numpy(), names,
+                              title=f"{example['sequence_id']} at step {step}")
+        self.tracker.log_figure(fig, f"forecasts/step_{step:07d}.png")
+
+    def _finish(self) -> None:
+        r = self.runner
+        self._say(f"finished: {r.state.step} steps, best ~IoU_f GMO {r.state.best_score:.2f} "
+                  f"at step {r.state.best_step}")

@@ -1,0 +1,345 @@
+"""The training loop's state and steps, independent of Ray.
+
+:class:`TrainRunner` owns everything a checkpoint must hold (model, optimizer, scheduler, grad
+scaler, step, epoch, best score, every rank's RNG state) and the two operations of the loop:
+``train_step`` and ``validate``.  ``occprophet.train.loop`` drives it inside Ray Train workers;
+tests drive it directly.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed as dist
+import torch.nn.functional as F
+
+from ..config import Config
+from ..data import build_dataset, collate
+from ..data.batch import to_device
+from ..data.sampler import ShardedEpochSampler
+from ..metrics import OccupancyMetric
+from ..model import build_model
+from .optim import build_optimizer, build_scheduler
+
+CHECKPOINT_FORMAT = 1
+STATE_FILE, WEIGHTS_FILE, META_FILE = "state.pt", "weights.pt", "meta.json"
+#: the validation metric that ranks checkpoints (paper's headline ~IoU_f on GMO)
+SCORE_METRIC = "val/iou_f_pooled/gmo"
+#: config groups a checkpoint's weights depend on; the rest (lr, steps, data size...) may change
+_ARCHITECTURE_GROUPS = ("grid", "cameras", "model")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be used: unreadable, or made by an incompatible configuration."""
+
+
+def architecture_fingerprint(cfg: Config) -> dict[str, Any]:
+    flat = cfg.to_flat_dict()
+    return {k: v for k, v in flat.items() if k.split(".")[0] in _ARCHITECTURE_GROUPS
+            and k != "model.pretrained"}
+
+
+def _digest(values: dict[str, Any]) -> str:
+    return hashlib.sha1(json.dumps(values, sort_keys=True).encode()).hexdigest()[:12]
+
+
+@dataclass
+class LoopState:
+    step: int = 0
+    epoch: int = 0
+    best_score: float = -math.inf
+    best_step: int = -1
+    history: list[dict[str, float]] = field(default_factory=list)  # validation results
+
+
+def _rng_state() -> dict[str, Any]:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
+            "python": random.getstate()}
+
+
+def _set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+def _world() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+class TrainRunner:
+    """One worker's share of a training run.
+
+    ``wrap`` turns the bare model into its distributed form (DDP through Ray's
+    ``prepare_model``); the bare model stays reachable as ``self.model`` for losses,
+    parameter groups and checkpoints.
+    """
+
+    def __init__(self, cfg: Config, device: torch.device | str = "cpu", wrap=None) -> None:
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.rank, self.world_size = _world()
+        t = cfg.train
+        # identical initial weights on every rank, different dropout/augmentation streams
+        torch.manual_seed(t.seed)
+        self.model = build_model(cfg)
+        if self.world_size > 1 and self.device.type == "cuda":
+            # SyncBN as upstream; torch supports it on GPUs only, so CPU (gloo) DDP keeps
+            # per-worker BatchNorm statistics
+            self.model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(self.model)
+        self.model.to(self.device)
+        self.net = wrap(self.model) if wrap else self.model
+        torch.manual_seed(t.seed + 1000 * self.rank)
+        np.random.seed((t.seed + 1000 * self.rank) % 2**32)
+        random.seed(t.seed + 1000 * self.rank)
+
+        self.train_set = build_dataset(cfg, "train")
+        self.val_set = build_dataset(cfg, "val")
+        self.sampler = ShardedEpochSampler(len(self.train_set), self.rank, self.world_size,
+                                           seed=t.seed, shuffle=True, drop_last=True)
+        if self.sampler.per_rank < t.batch_size:
+            raise ValueError(f"train split has {len(self.train_set)} sequences: fewer than "
+                             f"{t.batch_size} per worker for {self.world_size} workers")
+        self.steps_per_epoch = self.sampler.per_rank // t.batch_size
+        self.total_steps = t.max_steps or t.epochs * self.steps_per_epoch
+        self.val_every = t.val_every or self.steps_per_epoch
+
+        self.optimizer = build_optimizer(self.model, t)
+        self.scheduler = build_scheduler(self.optimizer, self.steps_per_epoch, t)
+        self.scaler = torch.amp.GradScaler(self.device.type, enabled=t.precision == "fp16")
+        self.state = LoopState()
+        self._epoch_iter = None
+
+    # --------------------------------------------------------------------------- data
+
+    def _loader(self, dataset, sampler, batch_size: int) -> torch.utils.data.DataLoader:
+        workers = self.cfg.data.num_workers
+        return torch.utils.data.DataLoader(
+            dataset, batch_size=batch_size, sampler=sampler, num_workers=workers,
+            collate_fn=collate, drop_last=True, persistent_workers=False,
+            pin_memory=self.device.type == "cuda", prefetch_factor=2 if workers else None)
+
+    def next_batch(self) -> dict:
+        """The next training batch; epochs roll over, and a restored run continues mid-epoch."""
+        while True:
+            if self._epoch_iter is None:
+                done_in_epoch = self.state.step - self.state.epoch * self.steps_per_epoch
+                self.sampler.set_position(self.state.epoch, done_in_epoch * self.cfg.train.batch_size)
+                self._epoch_iter = iter(self._loader(self.train_set, self.sampler,
+                                                     self.cfg.train.batch_size))
+            try:
+                return next(self._epoch_iter)
+            except StopIteration:
+                self.state.epoch += 1
+                self._epoch_iter = None
+
+    # --------------------------------------------------------------------------- steps
+
+    def train_step(self, batch: dict) -> dict[str, float]:
+        t = self.cfg.train
+        self.net.train()
+        batch = to_device(batch, self.device)
+        self.optimizer.zero_grad(set_to_none=True)
+        losses = self.model.loss(self.net(batch), batch)
+        self.scaler.scale(losses["loss"]).backward()
+        self.scaler.unscale_(self.optimizer)
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip)
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.scheduler.step()
+        self.state.step += 1
+        if self.state.step % self.steps_per_epoch == 0:
+            self.state.epoch = self.state.step // self.steps_per_epoch
+            self._epoch_iter = None
+        stats = {k: float(v.detach()) for k, v in losses.items()}
+        stats["grad_norm"] = float(grad_norm)
+        stats["lr"] = self.optimizer.param_groups[-1]["lr"]
+        if not math.isfinite(stats["loss"]):
+            raise FloatingPointError(f"loss is {stats['loss']} at step {self.state.step}")
+        return stats
+
+    @torch.no_grad()
+    def validate(self, keep_example: bool = False) -> tuple[dict[str, float], dict | None]:
+        """Streaming metric over this rank's shard of the val split, merged over all ranks."""
+        self.net.eval()
+        limit = min(len(self.val_set), self.cfg.train.val_limit or len(self.val_set))
+        sampler = ShardedEpochSampler(limit, self.rank, self.world_size, shuffle=False)
+        metric = OccupancyMetric.from_config(self.cfg)
+        loss_sum = torch.zeros(3, dtype=torch.float64)
+        example = None
+        for batch in self._loader(self.val_set, sampler, 1):
+            batch = to_device(batch, self.device)
+            out = self.model(batch)  # the bare model: no DDP hooks needed without backward
+            losses = self.model.loss(out, batch)
+            loss_sum += torch.tensor([float(losses["loss"]), float(losses["loss_occupancy"]), 1.0],
+                                     dtype=torch.float64)
+            metric.update_logits(out["occupancy"], batch["occupancy"])
+            if keep_example and example is None:
+                example = {"pred": predicted_labels(out["occupancy"][0], batch["occupancy"].shape[-3:]),
+                           "target": batch["occupancy"][0, -out["occupancy"].shape[1]:].cpu(),
+                           "sequence_id": batch["sequence_id"][0]}
+        metric.reduce_()
+        if self.world_size > 1:
+            dist.all_reduce(loss_sum)
+        values = {f"val/{k}": v for k, v in metric.compute().items()}
+        values["val/loss"] = float(loss_sum[0] / max(loss_sum[2], 1))
+        values["val/loss_occupancy"] = float(loss_sum[1] / max(loss_sum[2], 1))
+        return values, example
+
+    # --------------------------------------------------------------------------- checkpoints
+
+    def state_dict(self) -> dict[str, Any]:
+        rng = [_rng_state()]
+        if self.world_size > 1:
+            rng = [None] * self.world_size
+            dist.all_gather_object(rng, _rng_state())
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "loop": self.state.__dict__,
+            "rng": rng,
+        }
+
+    def save(self, directory: str | Path, extra_meta: dict[str, Any] | None = None) -> Path:
+        """Write ``state.pt`` + ``meta.json``; every rank must call it (RNG states are gathered)."""
+        state = self.state_dict()
+        directory = Path(directory)
+        if self.rank == 0:
+            directory.mkdir(parents=True, exist_ok=True)
+            torch.save(state, directory / STATE_FILE)
+            self._write_meta(directory, extra_meta)
+        return directory
+
+    def save_weights(self, directory: str | Path, extra_meta: dict[str, Any] | None = None) -> Path:
+        """Model weights + ``meta.json`` only (rank 0): what evaluation and MLflow artifacts need."""
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        torch.save(self.model.state_dict(), directory / WEIGHTS_FILE)
+        self._write_meta(directory, extra_meta)
+        return directory
+
+    def _write_meta(self, directory: Path, extra_meta: dict[str, Any] | None) -> None:
+        fingerprint = architecture_fingerprint(self.cfg)
+        meta = {"format": CHECKPOINT_FORMAT, "step": self.state.step, "epoch": self.state.epoch,
+                "preset": self.cfg.preset, "world_size": self.world_size,
+                "architecture_digest": _digest(fingerprint), "architecture": fingerprint,
+                "config": self.cfg.model_dump(mode="json"), **(extra_meta or {})}
+        (directory / META_FILE).write_text(json.dumps(meta, indent=1))
+
+    def restore(self, directory: str | Path) -> dict[str, Any]:
+        """Load a checkpoint written by :meth:`save`; refuse incompatible or unreadable ones."""
+        meta, state = read_checkpoint(directory, self.cfg)
+        if "optimizer" not in state:
+            raise CheckpointError(f"checkpoint {directory} holds weights only; training can only "
+                                  f"resume from a full checkpoint ({STATE_FILE})")
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.scaler.load_state_dict(state["scaler"])
+        self.state = LoopState(**state["loop"])
+        rng = state["rng"]
+        if len(rng) == self.world_size:
+            _set_rng_state(rng[self.rank])
+        # else: the worker count changed; weights and schedule continue, dropout streams restart
+        self._epoch_iter = None
+        return meta
+
+
+def read_checkpoint(directory: str | Path, cfg: Config | None = None,
+                    ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(meta, state) of a checkpoint directory, checked against ``cfg`` when given.
+
+    A full training checkpoint holds ``state.pt``; a weights-only one (the MLflow
+    ``best_checkpoint`` artifact) holds ``weights.pt``, returned as ``{"model": ...}``.
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise CheckpointError(f"checkpoint {directory} does not exist (expected a directory with "
+                              f"{META_FILE} and {STATE_FILE} or {WEIGHTS_FILE})")
+    meta_path = directory / META_FILE
+    state_path = next((directory / f for f in (STATE_FILE, WEIGHTS_FILE)
+                       if (directory / f).is_file()), None)
+    if not meta_path.is_file() or state_path is None:
+        missing = META_FILE if not meta_path.is_file() else f"{STATE_FILE} / {WEIGHTS_FILE}"
+        raise CheckpointError(f"checkpoint {directory} is incomplete: {missing} is missing")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except (OSError, ValueError) as err:
+        raise CheckpointError(f"checkpoint metadata {meta_path} is unreadable: {err}") from err
+    if meta.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"checkpoint {directory} has format {meta.get('format')!r}; "
+                              f"this version reads format {CHECKPOINT_FORMAT}")
+    if cfg is not None:
+        mine = architecture_fingerprint(cfg)
+        theirs = meta.get("architecture", {})
+        diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+        if diff:
+            shown = ", ".join(f"{k}: checkpoint {theirs.get(k)!r} vs config {mine.get(k)!r}"
+                              for k in diff[:6])
+            raise CheckpointError(f"checkpoint {directory} was made with a different architecture "
+                                  f"({shown}{', ...' if len(diff) > 6 else ''})")
+    try:
+        state = torch.load(state_path, map_location="cpu", weights_only=False)
+    except Exception as err:  # torch raises many types for truncated/corrupt files
+        raise CheckpointError(f"checkpoint state {state_path} is unreadable "
+                              f"({type(err).__name__}: {err})") from err
+    if state_path.name == WEIGHTS_FILE:
+        state = {"model": state}
+    return meta, state
+
+
+def load_model(directory: str | Path, device: str | torch.device = "cpu"):
+    """(model in eval mode, its Config, meta) from a full or weights-only checkpoint."""
+    meta, state = read_checkpoint(directory)
+    cfg = Config.model_validate(meta["config"])
+    model = build_model(cfg)
+    try:
+        model.load_state_dict(state["model"])
+    except RuntimeError as err:
+        raise CheckpointError(f"checkpoint {directory}: weights do not fit the model: {err}") from err
+    return model.to(device).eval(), cfg, meta
+
+
+def predicted_labels(logits: torch.Tensor, label_shape: tuple[int, int, int]) -> torch.Tensor:
+    """(T', K, x, y, z) feature-grid logits -> (T', X, Y, Z) uint8 labels, one slot at a time."""
+    slots = []
+    for slot in logits:
+        up = F.interpolate(slot[None].float(), size=tuple(label_shape), mode="trilinear",
+                           align_corners=False)
+        slots.append(up[0].argmax(0).to(torch.uint8).cpu())
+    return torch.stack(slots)
+
+
+class Stopwatch:
+    """Wall time split into data wait and compute, for throughput metrics."""
+
+    def __init__(self) -> None:
+        self.start = time.perf_counter()
+        self.data = self.total = 0.0
+        self.steps = 0
+
+    def add(self, data_s: float, step_s: float) -> None:
+        self.data += data_s
+        self.total += step_s
+        self.steps += 1
+
+    def rates(self, batch_size: int, world_size: int) -> dict[str, float]:
+        if not self.steps:
+            return {}
+        return {"perf/step_time_s": self.total / self.steps,
+                "perf/samples_per_s": batch_size * world_size * self.steps / max(self.total, 1e-9),
+                "perf/data_wait_fraction": self.data / max(self.total, 1e-9)}

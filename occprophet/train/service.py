@@ -1,0 +1,147 @@
+"""The driver side of a training run: check tracking, start or join Ray, fit, summarise.
+
+``run_training`` builds one ``ray.train.torch.TorchTrainer`` (Train V2) whose workers run
+:func:`occprophet.train.loop.train_loop_per_worker`.  The run's identity is ``(storage, name)``:
+re-running with the same pair resumes from the latest checkpoint, and a worker that dies is
+restarted from it (``FailureConfig``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from ..config import Config
+from ..tracking import check_tracking, latest_run_by_name, resolve_tracking_uri
+
+#: quiet, deterministic Ray defaults for our processes (users can override in the environment)
+RAY_ENV_DEFAULTS = {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_USAGE_STATS_ENABLED": "0"}
+
+
+class RunSpec(BaseModel):
+    """How and where a training run executes (the Config says *what* is trained)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str | None = None  # default: <preset>-<digest of the config>
+    workers: int = Field(1, ge=1)
+    cpus_per_worker: float = Field(1, gt=0)
+    gpus_per_worker: float = Field(0, ge=0)
+    storage: str = "outputs/ray"
+    tracking_uri: str | None = None  # default: sqlite:///<cwd>/mlflow.db
+    experiment: str = "occprophet"
+    address: str | None = None  # Ray cluster; None: RAY_ADDRESS or an embedded local Ray
+    max_failures: int = Field(3, ge=0)
+    parent_run_id: str | None = None  # MLflow parent (sweeps)
+    log_profile: bool = True
+    system_metrics: bool = True  # MLflow system metrics (CPU, memory, GPU with pynvml)
+
+
+def default_run_name(cfg: Config) -> str:
+    digest = hashlib.sha1(json.dumps(cfg.model_dump(mode="json"), sort_keys=True).encode())
+    return f"{cfg.preset}-{digest.hexdigest()[:8]}"
+
+
+def init_ray(address: str | None, num_cpus: int | None = None) -> None:
+    """Join ``address`` (or ``RAY_ADDRESS``), else start an embedded single-node Ray."""
+    import ray
+
+    for key, value in RAY_ENV_DEFAULTS.items():
+        os.environ.setdefault(key, value)
+    if ray.is_initialized():
+        return
+    address = address or os.environ.get("RAY_ADDRESS")
+    if address:
+        ray.init(address=address, log_to_driver=True)
+    else:
+        ray.init(num_cpus=num_cpus or os.cpu_count(), object_store_memory=512 * 2**20,
+                 log_to_driver=True, include_dashboard=True, dashboard_host="127.0.0.1")
+
+
+def build_trainer(cfg: Config, spec: RunSpec):
+    """The ``TorchTrainer`` for a run (exposed so sweeps can build one per trial)."""
+    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
+    from ray.train.torch import TorchTrainer
+
+    from .loop import train_loop_per_worker
+    from .runner import SCORE_METRIC
+
+    name = spec.name or default_run_name(cfg)
+    storage = str(Path(spec.storage).expanduser().resolve()) if "://" not in spec.storage else spec.storage
+    resources = {"CPU": spec.cpus_per_worker}
+    if spec.gpus_per_worker:
+        resources["GPU"] = spec.gpus_per_worker
+    env = dict(RAY_ENV_DEFAULTS)
+    if spec.tracking_uri:
+        env["MLFLOW_TRACKING_URI"] = spec.tracking_uri  # explicit: never a per-worker default DB
+    loop_config = {"cfg": cfg.model_dump(mode="json"),
+                   "run": {**spec.model_dump(), "name": name, "storage": storage}}
+    return TorchTrainer(
+        train_loop_per_worker,
+        train_loop_config=loop_config,
+        scaling_config=ScalingConfig(num_workers=spec.workers, use_gpu=spec.gpus_per_worker > 0,
+                                     resources_per_worker=resources),
+        run_config=RunConfig(
+            name=name, storage_path=storage,
+            failure_config=FailureConfig(max_failures=spec.max_failures),
+            checkpoint_config=CheckpointConfig(num_to_keep=cfg.train.keep_checkpoints,
+                                               checkpoint_score_attribute=SCORE_METRIC,
+                                               checkpoint_score_order="max"),
+            worker_runtime_env={"env_vars": env}),
+    )
+
+
+def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
+    """Train ``cfg`` as ``spec`` says and return a summary (also printed by the CLI)."""
+    spec = spec.model_copy(update={"tracking_uri": resolve_tracking_uri(spec.tracking_uri),
+                                   "name": spec.name or default_run_name(cfg)})
+    check_tracking(spec.tracking_uri)  # fail now, not after an hour of training
+    init_ray(spec.address)
+    start = time.perf_counter()
+    result = build_trainer(cfg, spec).fit()
+    wall = time.perf_counter() - start
+    metrics = dict(result.metrics or {})
+    from .runner import SCORE_METRIC
+
+    scored = [(c, m) for c, m in (getattr(result, "best_checkpoints", None) or [])
+              if isinstance(m.get(SCORE_METRIC), (int, float)) and m[SCORE_METRIC] == m[SCORE_METRIC]]
+    best = max(scored, key=lambda cm: cm[1][SCORE_METRIC]) if scored else None
+    run = latest_run_by_name(spec.tracking_uri, spec.experiment, spec.name)
+    return {
+        "name": spec.name,
+        "storage": str(Path(result.path)) if result.path else None,
+        "steps": metrics.get("step"),
+        "wall_s": round(wall, 1),
+        "metrics": {k: v for k, v in metrics.items() if k.startswith(("val/", "best/"))},
+        "latest_checkpoint": result.checkpoint.path if result.checkpoint else None,
+        "best_checkpoint": best[0].path if best else None,
+        "tracking_uri": spec.tracking_uri,
+        "mlflow_run_id": run.info.run_id if run is not None else None,
+        "error": repr(result.error) if result.error else None,
+    }
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    m = summary.get("metrics", {})
+
+    def pct(key: str) -> str:
+        v = m.get(key)
+        return f"{v:6.2f}" if isinstance(v, (int, float)) and v == v else "     -"
+
+    lines = [
+        f"run {summary['name']}: {summary.get('steps')} steps in {summary['wall_s']} s"
+        + (f"  ERROR {summary['error']}" if summary.get("error") else ""),
+        f"  GMO  IoU_c {pct('val/iou_c/gmo')}  IoU_f {pct('val/iou_f/gmo')}  "
+        f"~IoU_f {pct('val/iou_f_pooled/gmo')}  (best ~IoU_f {pct('best/score')})",
+        f"  checkpoints  {summary.get('storage')}",
+        f"  best         {summary.get('best_checkpoint')}",
+        f"  MLflow       {summary['tracking_uri']}  run {summary.get('mlflow_run_id')}",
+        f"  dashboard    occprophet mlflow-ui --mlflow-uri {summary['tracking_uri']}",
+    ]
+    return "\n".join(lines)
