@@ -38,13 +38,14 @@ def test_restore_continues_exactly(tmp_path):
         straight.train_step(straight.next_batch())
 
     first = TrainRunner(cfg)
-    for _ in range(3):  # crosses the epoch boundary (3 steps per epoch) and stops mid-epoch 2
+    for _ in range(2):  # stops mid-epoch (3 steps per epoch)
         first.train_step(first.next_batch())
     first.save(tmp_path / "ckpt")
     resumed = TrainRunner(cfg)
     meta = resumed.restore(tmp_path / "ckpt")
-    assert meta["step"] == 3 and resumed.state.step == 3 and resumed.state.epoch == 1
-    resumed.train_step(resumed.next_batch())
+    assert meta["step"] == 2 and resumed.state.step == 2 and resumed.state.epoch == 0
+    for _ in range(2):  # finishes epoch 0 mid-way through its loader, then crosses into epoch 1
+        resumed.train_step(resumed.next_batch())
     a, b = _weights(straight), _weights(resumed)
     assert all(torch.equal(a[k], b[k]) for k in a), "resumed run diverged from the uninterrupted one"
     assert resumed.scheduler.last_epoch == straight.scheduler.last_epoch

@@ -125,9 +125,12 @@ class TrainRunner:
 
     def _loader(self, dataset, sampler, batch_size: int) -> torch.utils.data.DataLoader:
         workers = self.cfg.data.num_workers
+        # its own generator: a new iterator must not draw from the global RNG (dropout), or a
+        # run restored mid-epoch would diverge from the uninterrupted one
+        generator = torch.Generator().manual_seed(self.cfg.train.seed + 7919 * self.state.epoch)
         return torch.utils.data.DataLoader(
             dataset, batch_size=batch_size, sampler=sampler, num_workers=workers,
-            collate_fn=collate, drop_last=True, persistent_workers=False,
+            collate_fn=collate, drop_last=True, persistent_workers=False, generator=generator,
             pin_memory=self.device.type == "cuda", prefetch_factor=2 if workers else None)
 
     def next_batch(self) -> dict:

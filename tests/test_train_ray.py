@@ -1,0 +1,138 @@
+"""Training through the real Ray Train TorchTrainer (2 CPU workers, gloo DDP) into a real MLflow
+sqlite store: tracking contents, worker-kill fault tolerance, resume of a stopped run."""
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import ray
+from mlflow import MlflowClient
+
+from occprophet.config import load_config
+from occprophet.train.service import RunSpec, run_training
+
+pytestmark = pytest.mark.slow
+
+OVERRIDES = {"data.train_sequences": 12, "data.val_sequences": 2, "train.max_steps": 6,
+             "train.val_every": 2, "train.log_every": 2, "train.warmup_iters": 2}
+SCORE = "val/iou_f_pooled/gmo"
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    os.environ.setdefault("RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS", "0")
+    ray.init(num_cpus=2, object_store_memory=256 * 2**20, include_dashboard=True,
+             log_to_driver=False, dashboard_host="127.0.0.1")
+    yield ray.get_runtime_context().gcs_address
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("train")
+    return root, f"sqlite:///{root / 'mlflow.db'}"
+
+
+@pytest.fixture(scope="module")
+def reference(cluster, store):
+    """One uninterrupted 2-worker run; the other tests compare against it."""
+    root, uri = store
+    cfg = load_config("cpu-smoke", OVERRIDES)
+    spec = RunSpec(name="reference", workers=2, storage=str(root / "ray"), tracking_uri=uri,
+                   max_failures=0)
+    return run_training(cfg, spec)
+
+
+def test_two_workers_train_and_log_everything_to_mlflow(reference, store):
+    _, uri = store
+    assert reference["error"] is None and reference["steps"] == 6
+    run = MlflowClient(uri).get_run(reference["mlflow_run_id"])
+    params, metrics = run.data.params, run.data.metrics
+    assert params["model.backbone"] == "r18" and params["data.train_sequences"] == "12"
+    assert float(params["complexity.params_m"]) > 1 and float(params["complexity.macs_g"]) > 0
+    assert float(params["complexity.flops_g"]) == pytest.approx(2 * float(params["complexity.macs_g"]),
+                                                                rel=0.01)
+    for key in (SCORE, "val/iou_c/gmo", "val/iou_f/gmo", "train/loss", "perf/samples_per_s"):
+        assert key in metrics, key
+    assert run.data.tags["preset"] == "cpu-smoke" and run.data.tags["occprophet.workers"] == "2"
+    history = MlflowClient(uri).get_metric_history(run.info.run_id, SCORE)
+    assert sorted(m.step for m in history) == [2, 4, 6]
+    artifacts = {a.path for a in MlflowClient(uri).list_artifacts(run.info.run_id)}
+    assert {"config.yaml", "forecasts", "best_checkpoint"} <= artifacts
+    best = {a.path for a in MlflowClient(uri).list_artifacts(run.info.run_id, "best_checkpoint")}
+    assert {"best_checkpoint/weights.pt", "best_checkpoint/meta.json"} <= best
+    assert run.info.status == "FINISHED"
+    checkpoints = sorted(p.name for p in Path(reference["storage"]).glob("checkpoint_step=*"))
+    assert checkpoints[-1] == "checkpoint_step=0000006"  # the latest is always kept
+    best_step = max(history, key=lambda m: m.value).step  # keep-best by ~IoU_f
+    assert reference["best_checkpoint"].endswith(f"checkpoint_step={best_step:07d}")
+
+
+def _registered(run_dir: Path, step: int) -> bool:
+    """Ray Train has recorded the checkpoint of ``step`` (so a restart or re-run finds it)."""
+    snapshot = run_dir / "checkpoint_manager_snapshot.json"
+    return snapshot.exists() and f"checkpoint_step={step:07d}" in snapshot.read_text()
+
+
+def _train_worker_pids():
+    from ray.util.state import list_actors
+    actors = list_actors(filters=[("class_name", "=", "RayTrainWorker"), ("state", "=", "ALIVE")])
+    return [a.pid for a in actors]
+
+
+def test_killed_worker_restarts_from_checkpoint_and_matches(reference, store):
+    root, uri = store
+    cfg = load_config("cpu-smoke", OVERRIDES)
+    spec = RunSpec(name="killed", workers=2, storage=str(root / "ray"), tracking_uri=uri,
+                   max_failures=2)
+    outcome = {}
+    thread = threading.Thread(target=lambda: outcome.update(run_training(cfg, spec)))
+    thread.start()
+    deadline = time.time() + 300
+    while not _registered(root / "ray" / "killed", 2) and time.time() < deadline and thread.is_alive():
+        time.sleep(0.5)
+    assert _registered(root / "ray" / "killed", 2), "no checkpoint was registered"
+    pids = _train_worker_pids()
+    assert pids
+    os.kill(pids[-1], signal.SIGKILL)
+    thread.join(timeout=600)
+    assert outcome["error"] is None and outcome["steps"] == 6
+    for key in (SCORE, "val/loss"):
+        assert outcome["metrics"][key] == pytest.approx(reference["metrics"][key], rel=1e-5), key
+    run = MlflowClient(uri).get_run(outcome["mlflow_run_id"])
+    assert int(run.data.tags["occprophet.starts"]) >= 2  # the same MLflow run, re-opened
+    assert int(run.data.tags["occprophet.resumed_from_step"]) >= 2  # from the checkpoint
+
+
+def test_stopped_run_resumes_with_same_name(reference, store, cluster, tmp_path):
+    root, uri = store
+    args = [sys.executable, "-m", "occprophet.cli", "train", "--preset", "cpu-smoke",
+            "--workers", "2", "--name", "stopped", "--storage", str(root / "ray"),
+            "--mlflow-uri", uri, "--address", cluster]
+    for key, value in OVERRIDES.items():
+        args += ["--set", f"{key}={value}"]
+    log = open(tmp_path / "first.log", "w")
+    first = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    deadline = time.time() + 300
+    while not _registered(root / "ray" / "stopped", 2) and time.time() < deadline and first.poll() is None:
+        time.sleep(0.5)
+    assert _registered(root / "ray" / "stopped", 2), (tmp_path / "first.log").read_text()[-2000:]
+    os.killpg(first.pid, signal.SIGINT)  # Ctrl-C on the driver
+    first.wait(timeout=120)
+    deadline = time.time() + 60
+    while _train_worker_pids() and time.time() < deadline:  # wait for the old workers to go
+        time.sleep(1)
+    second = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert second.returncode == 0, second.stderr[-3000:]
+    run = MlflowClient(uri).search_runs(
+        [MlflowClient(uri).get_experiment_by_name("occprophet").experiment_id],
+        filter_string="tags.`occprophet.run_name` = 'stopped'")
+    assert len(run) == 1  # one MLflow run across the stop and the resume
+    assert int(run[0].data.tags["occprophet.resumed_from_step"]) >= 2
+    final = run[0].data.metrics
+    assert final[SCORE] == pytest.approx(reference["metrics"][SCORE], rel=1e-5)
