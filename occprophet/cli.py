@@ -85,8 +85,17 @@ def format_profile(report: dict) -> str:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
+    """Profile the paper configurations, train cpu-demo on Ray, compare with the baselines."""
+    import os
+    from pathlib import Path
+
+    from mlflow import MlflowClient
+
+    from .evaluate import evaluate
     from .profiling import profile
-    from .train.smoke import smoke_train
+    from .train.runner import SCORE_METRIC
+    from .train.service import format_summary, run_training
+    from .viz import curve_figure, save_figure
 
     _log("== complexity of the paper configurations (meta device, no memory used)")
     rows = [("paper-nuscenes", []), ("paper-r18 (linear forecaster = paper E4A row)",
@@ -96,14 +105,44 @@ def cmd_demo(args: argparse.Namespace) -> int:
         r = profile(load_config(label.split()[0], sets))
         p_params, p_macs = PAPER_COMPLEXITY[label]
         print(f"{label:48s} {r['params_m']:9.1f} {p_params:6.0f} {r['macs_g']:8.0f} {p_macs:6.0f}")
-    _log(f"== {args.steps} training steps of {args.preset} on the synthetic world")
-    summary = smoke_train(load_config(args.preset, args.overrides), steps=args.steps, progress=_log)
-    print(json.dumps(summary, indent=2))
+
+    cfg = load_config(args.preset, _train_overrides(args))
+    if args.workers is None:
+        args.workers = max(1, min(2, os.cpu_count() or 1))
+    _log(f"== training {cfg.preset} on the synthetic world with {args.workers} Ray worker(s)")
+    summary = run_training(cfg, _run_spec(args))
+    print(format_summary(summary))
+    if summary.get("error"):
+        return 1
+
+    _log("== baselines on the same validation sequences")
+    baselines = {}
+    for name in ("all-free", "static-world"):
+        result = evaluate(cfg, "val", baseline=name, limit=cfg.train.val_limit)
+        baselines[name] = result["metrics"]["iou_f_pooled/gmo"]
+    client = MlflowClient(summary["tracking_uri"])
+    history = [(m.step, m.value) for m in
+               client.get_metric_history(summary["mlflow_run_id"], SCORE_METRIC)]
+    out = Path(args.storage).parent / "demo"
+    curve = curve_figure({"OccProphet ~IoU_f (GMO)": sorted(history)},
+                         {f"{k} (ground-truth present)" if k == "static-world" else k: v
+                          for k, v in baselines.items()},
+                         title=f"{cfg.preset}: ~IoU_f on {cfg.train.val_limit} val sequences",
+                         ylabel="~IoU_f GMO (%)")
+    save_figure(curve, out / "curve.png")
+    client.log_figure(summary["mlflow_run_id"], curve, "demo/curve.png")
+    print(f"\n{'step':>6s} {'~IoU_f':>8s}   baselines: " +
+          "  ".join(f"{k} {v:.2f}" for k, v in baselines.items()))
+    for step, value in sorted(history):
+        print(f"{step:6d} {value:8.2f}")
+    print(f"\ncurve: {out / 'curve.png'}   dashboard: occprophet mlflow-ui "
+          f"--mlflow-uri {summary['tracking_uri']}")
     return 0
 
 
 def _add_run_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--workers", type=int, default=1, help="Ray Train workers (DDP processes)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="Ray Train workers (DDP processes); train: 1, demo: up to 2")
     p.add_argument("--cpus-per-worker", type=float, default=1)
     p.add_argument("--gpus-per-worker", type=float, default=0)
     p.add_argument("--storage", default="outputs/ray", help="checkpoint root (shared by all nodes)")
@@ -120,7 +159,7 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
 def _run_spec(args: argparse.Namespace):
     from .train.service import RunSpec
 
-    return RunSpec(name=args.name, workers=args.workers, cpus_per_worker=args.cpus_per_worker,
+    return RunSpec(name=args.name, workers=args.workers or 1, cpus_per_worker=args.cpus_per_worker,
                    gpus_per_worker=args.gpus_per_worker, storage=args.storage,
                    tracking_uri=args.mlflow_uri, experiment=args.experiment, address=args.address,
                    max_failures=args.max_failures)
@@ -297,10 +336,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--print-only", action="store_true", help="print the command, do not run it")
     p.set_defaults(fn=cmd_mlflow_ui)
 
-    p = sub.add_parser("demo", help="quickstart main job: profile + a short synthetic training")
+    p = sub.add_parser("demo", help="quickstart main job: profile, train cpu-demo, compare baselines")
     _add_config_args(p, default="cpu-demo")
-    p.add_argument("--steps", type=int, default=20)
-    p.set_defaults(fn=cmd_demo)
+    _add_run_args(p)
+    p.set_defaults(fn=cmd_demo, workers=None)
     return parser
 
 

@@ -5,6 +5,9 @@ from __future__ import annotations
 from torch.utils.data import Dataset
 
 from ..config import Config
+from .batch import collate
+
+__all__ = ["build_dataset", "collate"]
 
 
 def build_dataset(cfg: Config, split: str) -> Dataset:
@@ -15,8 +18,3 @@ def build_dataset(cfg: Config, split: str) -> Dataset:
     from .cam4docc import Cam4DOccDataset
     return Cam4DOccDataset(cfg, split=split)
 
-
-def collate(samples: list[dict]) -> dict:
-    """Stack samples into the batch contract (metadata become lists)."""
-    from .synthetic import collate as _collate
-    return _collate(samples)

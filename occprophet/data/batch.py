@@ -34,6 +34,7 @@ IMAGE_MEAN = (0.485, 0.456, 0.406)
 IMAGE_STD = (0.229, 0.224, 0.225)
 TENSOR_KEYS = ("images", "intrinsics", "cam_to_ego", "img_aug", "ego_motion", "occupancy",
                "flow", "flow_valid")
+METADATA_KEYS = ("sequence_id", "present_token", "dataset")
 
 
 def sequence_frames(cfg: Config) -> int:
@@ -85,6 +86,18 @@ def random_batch(cfg: Config, batch_size: int = 1, device: str | torch.device = 
     batch.update(sequence_id=[f"random-{seed}-{i}" for i in range(b)],
                  present_token=[f"random-{seed}-{i}-t" for i in range(b)],
                  dataset=["random"] * b)
+    return batch
+
+
+def collate(samples: list[dict]) -> dict:
+    """Stack contract samples into a batch; metadata (and any non-tensor) become lists of length B."""
+    batch: dict = {}
+    for key in samples[0]:
+        values = [s[key] for s in samples]
+        batch[key] = torch.stack(values) if torch.is_tensor(values[0]) else list(values)
+    missing = [k for k in TENSOR_KEYS + METADATA_KEYS if k not in batch]
+    if missing:
+        raise KeyError(f"collate: samples lack {missing}")
     return batch
 
 

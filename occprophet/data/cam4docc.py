@@ -72,13 +72,12 @@ import torch
 from torch.utils.data import Dataset
 
 from ..config import Config
-from .batch import TENSOR_KEYS, sequence_frames
+from .batch import collate, sequence_frames
 from .transforms import augmentation_rng, draw_augmentation, normalise, resize_crop
 
 log = logging.getLogger(__name__)
 
 COMPACT_VERSION = 1
-METADATA_KEYS = ("sequence_id", "present_token", "dataset")
 
 
 class Cam4DOccDataError(ValueError):
@@ -802,18 +801,6 @@ def read_image(path: Path) -> np.ndarray:
     if bgr is None:
         raise Cam4DOccDataError(path, "cannot decode camera image (corrupt or not an image)")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
-def collate(samples: list[dict]) -> dict:
-    """Stack contract samples (tensors) into a batch; metadata become lists of length B."""
-    batch: dict = {}
-    for key in samples[0]:
-        values = [s[key] for s in samples]
-        batch[key] = torch.stack(values) if torch.is_tensor(values[0]) else list(values)
-    lacking = [k for k in TENSOR_KEYS + METADATA_KEYS if k not in batch]
-    if lacking:
-        raise KeyError(f"collate: samples lack {lacking}")
-    return batch
 
 
 def convert_labels(cfg: Config, root: str | os.PathLike, split: str = "train", *,

@@ -19,5 +19,6 @@ model:
   channels_per_head: 8
   ocfnet_channels: 16
   ocfnet_fpn_channels: 48
-data: {dataset: synthetic, train_sequences: 2000, val_sequences: 100, num_workers: 1}
-train: {batch_size: 1, warmup_iters: 50, epochs: 1}
+data: {dataset: synthetic, train_sequences: 400, val_sequences: 100, num_workers: 1}
+# 2 workers x 200 steps per epoch; 2 epochs take ~15 min on 2 cores
+train: {batch_size: 1, warmup_iters: 50, epochs: 2, val_every: 100, val_limit: 40, log_every: 10}

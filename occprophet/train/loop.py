@@ -73,7 +73,7 @@ class WorkerLoop:
         self.tracker = RunTracker(uri, experiment=self.spec.get("experiment", "occprophet"),
                                   system_metrics=self.spec.get("system_metrics", True))
         tags = {"occprophet.storage": self.spec.get("storage", ""),
-                "occprophet.workers": str(self.world_size)}
+                "occprophet.workers": str(self.world_size), **self.spec.get("tags", {})}
         self.tracker.start(self.spec["name"], self.cfg, tags=tags,
                            parent_run_id=self.spec.get("parent_run_id"))
         self.tracker.log_config(self.cfg)

@@ -21,7 +21,8 @@ from ..config import Config
 from ..tracking import check_tracking, latest_run_by_name, resolve_tracking_uri
 
 #: quiet, deterministic Ray defaults for our processes (users can override in the environment)
-RAY_ENV_DEFAULTS = {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_USAGE_STATS_ENABLED": "0"}
+RAY_ENV_DEFAULTS = {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_USAGE_STATS_ENABLED": "0",
+                    "RAY_TRAIN_ENABLE_PRINT_PATCH": "0"}  # progress lines once, not twice
 
 
 class RunSpec(BaseModel):
@@ -41,6 +42,21 @@ class RunSpec(BaseModel):
     parent_run_id: str | None = None  # MLflow parent (sweeps)
     log_profile: bool = True
     system_metrics: bool = True  # MLflow system metrics (CPU, memory, GPU with pynvml)
+    tags: dict[str, str] = Field(default_factory=dict)  # extra MLflow tags of the run
+
+
+def driver_tags() -> dict[str, str]:
+    """Ray job id and job submission id of this driver (workers cannot see the latter)."""
+    import ray
+
+    tags = {"ray_job_id": ray.get_runtime_context().get_job_id()}
+    try:
+        metadata = json.loads(os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR", "{}")).get("metadata", {})
+    except ValueError:
+        metadata = {}
+    if metadata.get("job_submission_id"):
+        tags["ray_submission_id"] = metadata["job_submission_id"]
+    return tags
 
 
 def default_run_name(cfg: Config) -> str:
@@ -103,6 +119,7 @@ def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
                                    "name": spec.name or default_run_name(cfg)})
     check_tracking(spec.tracking_uri)  # fail now, not after an hour of training
     init_ray(spec.address)
+    spec = spec.model_copy(update={"tags": {**driver_tags(), **spec.tags}})
     start = time.perf_counter()
     result = build_trainer(cfg, spec).fit()
     wall = time.perf_counter() - start

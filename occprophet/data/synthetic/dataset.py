@@ -17,14 +17,13 @@ import torch
 from torch.utils.data import Dataset
 
 from ...config import Config
-from ..batch import IMAGE_MEAN, IMAGE_STD, TENSOR_KEYS, sequence_frames
+from ..batch import IMAGE_MEAN, IMAGE_STD, collate, sequence_frames
 from ..rig import surround_rig
 from .labels import BoxTracks, build_tracks, ego_motion, occupancy_and_flow
 from .render import render
 from .scene import Scene, generate_scene, scene_rng
 
 SPLITS = ("train", "val")
-METADATA_KEYS = ("sequence_id", "present_token", "dataset")
 
 
 def scene_extent(cfg: Config) -> float:
@@ -164,18 +163,6 @@ class SyntheticDataset(Dataset):
 
     def __getitem__(self, index: int) -> dict:
         return to_sample(self.sequence(index), debug=self.debug)
-
-
-def collate(samples: list[dict]) -> dict:
-    """Stack samples into the batch contract; metadata (and any non-tensor) become lists."""
-    batch: dict = {}
-    for key in samples[0]:
-        values = [s[key] for s in samples]
-        batch[key] = torch.stack(values) if torch.is_tensor(values[0]) else list(values)
-    missing = [k for k in TENSOR_KEYS + METADATA_KEYS if k not in batch]
-    if missing:
-        raise KeyError(f"collate: samples lack {missing}")
-    return batch
 
 
 def bench(cfg: Config, n: int = 20, split: str = "train", start: int = 0) -> dict:

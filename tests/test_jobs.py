@@ -1,0 +1,77 @@
+"""The cluster path end to end: `ray start --head` on loopback (token auth), `ray job submit`
+of jobs/train.py, and cleanup of exactly the processes this test started."""
+
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from mlflow import MlflowClient
+
+pytestmark = pytest.mark.slow
+REPO = Path(__file__).resolve().parents[1]
+RAY = str(Path(sys.executable).parent / "ray")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture()
+def head(tmp_path):
+    env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(16),
+           "RAY_USAGE_STATS_ENABLED": "0"}
+    port, dashboard = _free_port(), _free_port()
+    log = open(tmp_path / "head.log", "w")
+    proc = subprocess.Popen(
+        [RAY, "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
+         "--dashboard-host=127.0.0.1", f"--dashboard-port={dashboard}", "--num-cpus=2",
+         "--disable-usage-stats"],
+        env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    address = f"http://127.0.0.1:{dashboard}"
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        ok = subprocess.run([RAY, "job", "list", "--address", address], env=env,
+                            capture_output=True, text=True)
+        if ok.returncode == 0:
+            break
+        assert proc.poll() is None, (tmp_path / "head.log").read_text()[-2000:]
+        time.sleep(2)
+    else:
+        pytest.fail("the Ray head did not come up: " + (tmp_path / "head.log").read_text()[-2000:])
+    yield address, env
+    os.killpg(proc.pid, signal.SIGTERM)  # `ray start --block` stops the processes it started
+    try:
+        proc.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+
+
+def test_ray_job_submit_trains_on_the_cluster(head, tmp_path):
+    address, env = head
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    submit = [RAY, "job", "submit", "--address", address, "--working-dir", str(REPO), "--",
+              sys.executable, "jobs/train.py", "--preset", "cpu-smoke", "--name", "submitted",
+              "--max-steps", "2", "--set", "train.val_every=2", "--set", "data.train_sequences=4",
+              "--set", "data.val_sequences=1", "--storage", str(tmp_path / "ray"),
+              "--mlflow-uri", uri]
+    done = subprocess.run(submit, env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
+    assert "succeeded" in done.stdout + done.stderr
+    assert "run submitted: 2 steps" in done.stdout
+    runs = MlflowClient(uri).search_runs(
+        [MlflowClient(uri).get_experiment_by_name("occprophet").experiment_id])
+    assert len(runs) == 1 and runs[0].info.status == "FINISHED"
+    assert runs[0].data.tags.get("ray_submission_id", "").startswith("raysubmit_")
+    # without the token the cluster refuses the client
+    anonymous = {k: v for k, v in env.items() if k != "RAY_AUTH_TOKEN"}
+    refused = subprocess.run([RAY, "job", "list", "--address", address], env=anonymous,
+                             capture_output=True, text=True, timeout=120)
+    assert refused.returncode != 0
