@@ -136,3 +136,28 @@ def test_stopped_run_resumes_with_same_name(reference, store, cluster, tmp_path)
     assert int(run[0].data.tags["occprophet.resumed_from_step"]) >= 2
     final = run[0].data.metrics
     assert final[SCORE] == pytest.approx(reference["metrics"][SCORE], rel=1e-5)
+
+
+def _evaluate(*args):
+    done = subprocess.run([sys.executable, "-m", "occprophet.cli", "evaluate", *args, "--json"],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    import json
+    return json.loads(done.stdout)
+
+
+def test_evaluate_checkpoint_and_mlflow_run(reference, store):
+    _, uri = store
+    from_checkpoint = _evaluate("--checkpoint", reference["latest_checkpoint"])
+    assert from_checkpoint["source"] == "model" and from_checkpoint["sequences"] == 2
+    # the last checkpoint was validated on the same 2 val sequences during training
+    history = MlflowClient(uri).get_metric_history(reference["mlflow_run_id"], SCORE)
+    last = max(history, key=lambda m: m.step)
+    assert from_checkpoint["metrics"]["iou_f_pooled/gmo"] == pytest.approx(last.value, rel=1e-5)
+    from_run = _evaluate("--run-id", reference["mlflow_run_id"], "--mlflow-uri", uri, "--log-mlflow")
+    assert set(from_run["metrics"]) == set(from_checkpoint["metrics"])
+    logged = MlflowClient(uri).get_run(reference["mlflow_run_id"]).data.metrics
+    assert "eval/val/iou_f_pooled/gmo" in logged
+    bad = subprocess.run([sys.executable, "-m", "occprophet.cli", "evaluate", "--checkpoint",
+                          str(Path(reference["storage"]) / "nope")], capture_output=True, text=True)
+    assert bad.returncode == 2 and "does not exist" in bad.stderr

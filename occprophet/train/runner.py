@@ -176,6 +176,11 @@ class TrainRunner:
     def validate(self, keep_example: bool = False) -> tuple[dict[str, float], dict | None]:
         """Streaming metric over this rank's shard of the val split, merged over all ranks."""
         self.net.eval()
+        if self.world_size > 1:
+            # score the weights the checkpoint holds: rank 0's BatchNorm statistics on every
+            # rank (without SyncBN each rank's running stats drift apart between forwards)
+            for buffer in self.model.buffers():
+                dist.broadcast(buffer, src=0)
         limit = min(len(self.val_set), self.cfg.train.val_limit or len(self.val_set))
         sampler = ShardedEpochSampler(limit, self.rank, self.world_size, shuffle=False)
         metric = OccupancyMetric.from_config(self.cfg)
