@@ -47,10 +47,21 @@ def head(tmp_path):
     else:
         pytest.fail("the Ray head did not come up: " + (tmp_path / "head.log").read_text()[-2000:])
     yield address, env
-    os.killpg(proc.pid, signal.SIGTERM)  # `ray start --block` stops the processes it started
+    # stop exactly what this test started: the `ray start --block` process group
+    os.killpg(proc.pid, signal.SIGTERM)
     try:
         proc.wait(timeout=60)
     except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    deadline = time.time() + 30
+    while time.time() < deadline:
+        try:
+            os.killpg(proc.pid, 0)  # raylet, GCS, dashboard... of this group still alive?
+        except ProcessLookupError:
+            break
+        time.sleep(1)
+    else:
         os.killpg(proc.pid, signal.SIGKILL)
 
 

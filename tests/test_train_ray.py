@@ -26,7 +26,7 @@ SCORE = "val/iou_f_pooled/gmo"
 @pytest.fixture(scope="module")
 def cluster():
     os.environ.setdefault("RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS", "0")
-    ray.init(num_cpus=2, object_store_memory=256 * 2**20, include_dashboard=True,
+    ray.init(address="local", num_cpus=2, object_store_memory=256 * 2**20, include_dashboard=True,
              log_to_driver=False, dashboard_host="127.0.0.1")
     yield ray.get_runtime_context().gcs_address
     ray.shutdown()
@@ -79,13 +79,14 @@ def _registered(run_dir: Path, step: int) -> bool:
     return snapshot.exists() and f"checkpoint_step={step:07d}" in snapshot.read_text()
 
 
-def _train_worker_pids():
+def _train_worker_pids(address: str):
     from ray.util.state import list_actors
-    actors = list_actors(filters=[("class_name", "=", "RayTrainWorker"), ("state", "=", "ALIVE")])
+    actors = list_actors(address=address,  # explicit: never a stale cluster of another test
+                         filters=[("class_name", "=", "RayTrainWorker"), ("state", "=", "ALIVE")])
     return [a.pid for a in actors]
 
 
-def test_killed_worker_restarts_from_checkpoint_and_matches(reference, store):
+def test_killed_worker_restarts_from_checkpoint_and_matches(reference, store, cluster):
     root, uri = store
     cfg = load_config("cpu-smoke", OVERRIDES)
     spec = RunSpec(name="killed", workers=2, storage=str(root / "ray"), tracking_uri=uri,
@@ -97,7 +98,7 @@ def test_killed_worker_restarts_from_checkpoint_and_matches(reference, store):
     while not _registered(root / "ray" / "killed", 2) and time.time() < deadline and thread.is_alive():
         time.sleep(0.5)
     assert _registered(root / "ray" / "killed", 2), "no checkpoint was registered"
-    pids = _train_worker_pids()
+    pids = _train_worker_pids(cluster)
     assert pids
     os.kill(pids[-1], signal.SIGKILL)
     thread.join(timeout=600)
@@ -125,7 +126,7 @@ def test_stopped_run_resumes_with_same_name(reference, store, cluster, tmp_path)
     os.killpg(first.pid, signal.SIGINT)  # Ctrl-C on the driver
     first.wait(timeout=120)
     deadline = time.time() + 60
-    while _train_worker_pids() and time.time() < deadline:  # wait for the old workers to go
+    while _train_worker_pids(cluster) and time.time() < deadline:  # wait for the old workers to go
         time.sleep(1)
     second = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert second.returncode == 0, second.stderr[-3000:]

@@ -76,7 +76,8 @@ def init_ray(address: str | None, num_cpus: int | None = None) -> None:
     if address:
         ray.init(address=address, log_to_driver=True)
     else:
-        ray.init(num_cpus=num_cpus or os.cpu_count(), object_store_memory=512 * 2**20,
+        ray.init(address="local",  # a new embedded cluster, never a stale `ray start` one
+                 num_cpus=num_cpus or os.cpu_count(), object_store_memory=512 * 2**20,
                  log_to_driver=True, include_dashboard=True, dashboard_host="127.0.0.1")
 
 
