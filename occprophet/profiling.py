@@ -143,7 +143,8 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
-def _peak_memory_mb(device: torch.device) -> float:
+def peak_memory_mb(device: torch.device) -> float:
+    """CUDA: max allocated; CPU: the process's peak RSS (Linux reports KiB)."""
     if device.type == "cuda":
         return torch.cuda.max_memory_allocated(device) / 2**20
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # process peak RSS (Linux: KiB)
@@ -180,7 +181,7 @@ def measure(cfg: Config, device: str | None = None, iters: int = 3, warmup: int 
         mean = sum(times) / len(times)
         out[phase] = {"latency_ms": round(1000 * mean, 2), "min_ms": round(1000 * min(times), 2),
                       "per_second": round(cfg.train.batch_size / mean, 3),
-                      "peak_memory_mb": round(_peak_memory_mb(dev), 1)}
+                      "peak_memory_mb": round(peak_memory_mb(dev), 1)}
 
     model.eval()
 

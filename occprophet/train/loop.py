@@ -7,7 +7,6 @@ every rank takes part in DDP, validation merging and ``ray.train.report``.
 
 from __future__ import annotations
 
-import resource
 import sys
 import tempfile
 import time
@@ -18,18 +17,13 @@ import ray.train.torch
 import torch
 
 from ..config import Config
+from ..profiling import peak_memory_mb
 from ..tracking import RunTracker
 from .runner import SCORE_METRIC, Stopwatch, TrainRunner
 
 
 def train_loop_per_worker(config: dict[str, Any]) -> None:
     WorkerLoop(config).run()
-
-
-def _peak_memory_mb(device: torch.device) -> float:
-    if device.type == "cuda":
-        return torch.cuda.max_memory_allocated(device) / 2**20
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 class WorkerLoop:
@@ -113,7 +107,7 @@ class WorkerLoop:
                 metrics = {f"train/{k}": v for k, v in stats.items()}
                 metrics.update(rates)
                 metrics.update({"epoch": r.state.epoch, "step": step,
-                                "perf/peak_memory_mb": _peak_memory_mb(self.device)})
+                                "perf/peak_memory_mb": peak_memory_mb(self.device)})
                 self._say(f"step {step}/{total}  loss {stats['loss']:.4f}  "
                           f"lr {stats['lr']:.2e}  {rates.get('perf/step_time_s', 0):.2f} s/step  "
                           f"data {100 * rates.get('perf/data_wait_fraction', 0):.0f}%  ETA {eta:.0f} s")
