@@ -26,6 +26,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from .config import Config
 from .data.batch import random_batch
 from .model import build_model
+from .train.optim import build_optimizer
 
 #: component -> module-path fragments that belong to it (first match wins, in this order)
 COMPONENTS: tuple[tuple[str, tuple[str, ...]], ...] = (
@@ -192,8 +193,7 @@ def measure(cfg: Config, device: str | None = None, iters: int = 3, warmup: int 
     timed(forward, "forward")
     if train_step:
         model.train()
-        optimizer = torch.optim.AdamW(model.parameter_groups(cfg.train.lr, cfg.train.backbone_lr_mult,
-                                                             cfg.train.weight_decay))
+        optimizer = build_optimizer(model, cfg.train)
 
         def step() -> None:
             optimizer.zero_grad(set_to_none=True)
