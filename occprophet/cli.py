@@ -145,6 +145,11 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
                    help="Ray Train workers (DDP processes); train: 1, demo: up to 2")
     p.add_argument("--cpus-per-worker", type=float, default=1)
     p.add_argument("--gpus-per-worker", type=float, default=0)
+    p.add_argument("--mock-gpu", action="store_true",
+                   help="request GPUs as the MOCK_GPU resource and train on CPU (CI, scheduling tests)")
+    p.add_argument("--placement-strategy", default="PACK",
+                   choices=["PACK", "SPREAD", "STRICT_PACK", "STRICT_SPREAD"],
+                   help="how the workers spread over nodes (STRICT_SPREAD: one per node)")
     p.add_argument("--storage", default="outputs/ray", help="checkpoint root (shared by all nodes)")
     p.add_argument("--name", default=None, help="run name; same storage + name resumes")
     p.add_argument("--mlflow-uri", default=None, help="tracking URI (default sqlite:///<cwd>/mlflow.db)")
@@ -160,7 +165,8 @@ def _run_spec(args: argparse.Namespace):
     from .train.service import RunSpec
 
     return RunSpec(name=args.name, workers=args.workers or 1, cpus_per_worker=args.cpus_per_worker,
-                   gpus_per_worker=args.gpus_per_worker, storage=args.storage,
+                   gpus_per_worker=args.gpus_per_worker, mock_gpu=args.mock_gpu,
+                   placement_strategy=args.placement_strategy, storage=args.storage,
                    tracking_uri=args.mlflow_uri, experiment=args.experiment, address=args.address,
                    max_failures=args.max_failures)
 

@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -23,6 +24,10 @@ from ..tracking import check_tracking, latest_run_by_name, resolve_tracking_uri
 #: quiet, deterministic Ray defaults for our processes (users can override in the environment)
 RAY_ENV_DEFAULTS = {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_USAGE_STATS_ENABLED": "0",
                     "RAY_TRAIN_ENABLE_PRINT_PATCH": "0"}  # progress lines once, not twice
+
+#: the custom resource GPU requests become under ``mock_gpu`` (Ray's own Train benchmark does the
+#: same): the scheduling path of a GPU cluster runs on CPU machines, the workers train on CPU
+MOCK_GPU = "MOCK_GPU"
 
 
 class RunSpec(BaseModel):
@@ -34,6 +39,8 @@ class RunSpec(BaseModel):
     workers: int = Field(1, ge=1)
     cpus_per_worker: float = Field(1, gt=0)
     gpus_per_worker: float = Field(0, ge=0)
+    mock_gpu: bool = False  # request GPUs as the MOCK_GPU resource and train on CPU
+    placement_strategy: Literal["PACK", "SPREAD", "STRICT_PACK", "STRICT_SPREAD"] = "PACK"
     storage: str = "outputs/ray"
     tracking_uri: str | None = None  # default: sqlite:///<cwd>/mlflow.db
     experiment: str = "occprophet"
@@ -64,8 +71,11 @@ def default_run_name(cfg: Config) -> str:
     return f"{cfg.preset}-{digest.hexdigest()[:8]}"
 
 
-def init_ray(address: str | None, num_cpus: int | None = None) -> None:
-    """Join ``address`` (or ``RAY_ADDRESS``), else start an embedded single-node Ray."""
+def init_ray(address: str | None, num_cpus: int | None = None, mock_gpus: int = 0) -> None:
+    """Join ``address`` (or ``RAY_ADDRESS``), else start an embedded single-node Ray.
+
+    ``mock_gpus``: an embedded Ray advertises that many ``MOCK_GPU`` resources (see ``MOCK_GPU``).
+    """
     import ray
 
     for key, value in RAY_ENV_DEFAULTS.items():
@@ -78,11 +88,20 @@ def init_ray(address: str | None, num_cpus: int | None = None) -> None:
     else:
         ray.init(address="local",  # a new embedded cluster, never a stale `ray start` one
                  num_cpus=num_cpus or os.cpu_count(), object_store_memory=512 * 2**20,
+                 resources={MOCK_GPU: mock_gpus} if mock_gpus else None,
                  log_to_driver=True, include_dashboard=True, dashboard_host="127.0.0.1")
 
 
-def build_trainer(cfg: Config, spec: RunSpec):
-    """The ``TorchTrainer`` for a run (exposed so sweeps can build one per trial)."""
+def worker_resources(spec: RunSpec) -> dict[str, float]:
+    """Ray resources of one training worker (GPUs as ``MOCK_GPU`` under ``spec.mock_gpu``)."""
+    resources = {"CPU": spec.cpus_per_worker}
+    if spec.gpus_per_worker:
+        resources[MOCK_GPU if spec.mock_gpu else "GPU"] = spec.gpus_per_worker
+    return resources
+
+
+def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None):
+    """The ``TorchTrainer`` for a run; sweeps build one per trial with Tune's report callback."""
     from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
 
@@ -91,9 +110,6 @@ def build_trainer(cfg: Config, spec: RunSpec):
 
     name = spec.name or default_run_name(cfg)
     storage = str(Path(spec.storage).expanduser().resolve()) if "://" not in spec.storage else spec.storage
-    resources = {"CPU": spec.cpus_per_worker}
-    if spec.gpus_per_worker:
-        resources["GPU"] = spec.gpus_per_worker
     env = dict(RAY_ENV_DEFAULTS)
     if spec.tracking_uri:
         env["MLFLOW_TRACKING_URI"] = spec.tracking_uri  # explicit: never a per-worker default DB
@@ -102,14 +118,17 @@ def build_trainer(cfg: Config, spec: RunSpec):
     return TorchTrainer(
         train_loop_per_worker,
         train_loop_config=loop_config,
-        scaling_config=ScalingConfig(num_workers=spec.workers, use_gpu=spec.gpus_per_worker > 0,
-                                     resources_per_worker=resources),
+        scaling_config=ScalingConfig(num_workers=spec.workers,
+                                     use_gpu=spec.gpus_per_worker > 0 and not spec.mock_gpu,
+                                     resources_per_worker=worker_resources(spec),
+                                     placement_strategy=spec.placement_strategy),
         run_config=RunConfig(
             name=name, storage_path=storage,
             failure_config=FailureConfig(max_failures=spec.max_failures),
             checkpoint_config=CheckpointConfig(num_to_keep=cfg.train.keep_checkpoints,
                                                checkpoint_score_attribute=SCORE_METRIC,
                                                checkpoint_score_order="max"),
+            callbacks=list(callbacks or []),
             worker_runtime_env={"env_vars": env}),
     )
 
@@ -119,7 +138,7 @@ def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
     spec = spec.model_copy(update={"tracking_uri": resolve_tracking_uri(spec.tracking_uri),
                                    "name": spec.name or default_run_name(cfg)})
     check_tracking(spec.tracking_uri)  # fail now, not after an hour of training
-    init_ray(spec.address)
+    init_ray(spec.address, mock_gpus=math.ceil(spec.workers * spec.gpus_per_worker) if spec.mock_gpu else 0)
     spec = spec.model_copy(update={"tags": {**driver_tags(), **spec.tags}})
     start = time.perf_counter()
     result = build_trainer(cfg, spec).fit()
