@@ -191,6 +191,64 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 1 if summary.get("error") else 0
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from .sweep import SweepPlan, SweepSettings, load_spec, run_sweep
+
+    plan = SweepPlan(spec=load_spec(args.spec), source=args.spec,
+                     preset=args.preset, overrides=_train_overrides(args), only=args.only,
+                     seeds=args.seeds)
+    settings = SweepSettings(
+        name=args.name, storage=args.storage, tracking_uri=args.mlflow_uri,
+        experiment=args.experiment, address=args.address, max_concurrent=args.max_concurrent,
+        resume=args.resume, workers=args.workers, cpus_per_worker=args.cpus_per_worker,
+        gpus_per_worker=args.gpus_per_worker, mock_gpu=args.mock_gpu,
+        max_failures=args.max_failures)
+    plan.check()
+    if args.print_plan:
+        print(json.dumps(_sweep_plan_rows(plan), indent=2))
+        return 0
+    summary = run_sweep(plan, settings)
+    from .sweep import to_markdown
+    print(to_markdown(summary["table"]))
+    print(f"sweep {summary['name']}: {summary['status']}, {summary['trials']} trial(s) in "
+          f"{summary['wall_s']} s; table {summary['files'].get('markdown')}; MLflow parent run "
+          f"{summary['parent_run_id']} ({summary['tracking_uri']})")
+    for error in summary["errors"]:
+        print(f"  trial error: {error}")
+    if args.json:
+        print(json.dumps({k: v for k, v in summary.items() if k != "table"}, indent=2, default=str))
+    return {"FINISHED": 0, "KILLED": 130}.get(summary["status"], 1)
+
+
+def _sweep_plan_rows(plan) -> list[dict]:
+    """Every grid trial's variant, seed and the config values it changes (--print-plan)."""
+    base = plan.trial_config(seed=plan.trial_seeds[0]).to_flat_dict()
+    rows = []
+    for variant in plan.trial_variants or [None]:
+        for seed in plan.trial_seeds:
+            flat = plan.trial_config(variant.name if variant else None, seed).to_flat_dict()
+            rows.append({"variant": variant.name if variant else "(searched)", "seed": seed,
+                         "changes": {k: v for k, v in flat.items() if base.get(k) != v}})
+    return rows
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from .sweep import build_table, publish_table, to_markdown
+    from .tracking import RunTracker, resolve_tracking_uri
+
+    uri = resolve_tracking_uri(args.mlflow_uri)
+    table = build_table(uri, args.sweep_run)
+    tracker = None
+    if args.log_mlflow:
+        tracker = RunTracker(uri, system_metrics=False)
+        tracker.run_id = args.sweep_run
+    out = args.out or f"sweep-report-{table['sweep']}"
+    files = publish_table(table, out, tracker)
+    print(to_markdown(table))
+    print(f"written: {', '.join(files.values())}")
+    return 0
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from .evaluate import evaluate
     from .metrics import format_table
@@ -253,6 +311,19 @@ def cmd_mlflow_ui(args: argparse.Namespace) -> int:
     return subprocess.call(command)
 
 
+def cmd_mlflow_server(args: argparse.Namespace) -> int:
+    import os
+
+    from .mlflow_server import BACKEND_ENV, run_server
+
+    # the server replaces this process (exec) unless --print-only; the password is never shown
+    command = run_server(args.backend_store_uri or os.environ.get(BACKEND_ENV, ""),
+                         args.artifacts_destination, host=args.host, port=args.port,
+                         workers=args.workers, print_only=args.print_only, log=_log)
+    print(command)
+    return 0
+
+
 def cmd_data(args: argparse.Namespace) -> int:
     cfg = load_config(args.preset, args.overrides)
     if args.data_verb == "bench":
@@ -303,6 +374,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="also print the summary as JSON")
     p.set_defaults(fn=cmd_train)
 
+    p = sub.add_parser("sweep", help="a Ray Tune sweep of a tune_spaces/*.yaml table, in MLflow")
+    p.add_argument("spec", help="sweep spec, e.g. tune_spaces/components.yaml")
+    p.add_argument("--preset", default=None, help="replace the spec's preset (e.g. cpu-demo; the "
+                   "preset then keeps its own schedule)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value in every trial (repeatable)")
+    _add_run_args(p)
+    p.set_defaults(storage="outputs/sweeps", cpus_per_worker=None, gpus_per_worker=None)  # None: the spec's
+    p.add_argument("--max-concurrent", type=int, default=None,
+                   help="trials at once (default: as many as the cluster's resources hold)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted sweep (finished trials are not re-run)")
+    p.add_argument("--only", nargs="+", default=[], metavar="VARIANT", help="run these rows only")
+    p.add_argument("--seeds", nargs="+", type=int, default=None, help="replace the spec's seeds")
+    p.add_argument("--print-plan", action="store_true", help="print the trials, run nothing")
+    p.add_argument("--json", action="store_true", help="also print the summary as JSON")
+    p.set_defaults(fn=cmd_sweep)
+
+    p = sub.add_parser("report", help="rebuild a sweep's table (markdown, CSV, plot) from MLflow")
+    p.add_argument("--sweep-run", required=True, help="the sweep's MLflow parent run id")
+    p.add_argument("--mlflow-uri", default=None)
+    p.add_argument("--out", default=None, help="directory (default ./sweep-report-<sweep>)")
+    p.add_argument("--log-mlflow", action="store_true", help="also log the table to the parent run")
+    p.set_defaults(fn=cmd_report)
+
     p = sub.add_parser("evaluate", help="metric JSON of a checkpoint, an MLflow run or a baseline")
     _add_config_args(p, default="cpu-demo")
     source = p.add_mutually_exclusive_group()
@@ -342,6 +438,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--print-only", action="store_true", help="print the command, do not run it")
     p.set_defaults(fn=cmd_mlflow_ui)
 
+    p = sub.add_parser("mlflow-server", help="team MLflow server: database backend store, "
+                       "artifacts served through it")
+    p.add_argument("--backend-store-uri", default=None,
+                   help="SQLAlchemy URI, e.g. postgresql://USER:PASSWORD@HOST:5432/DB "
+                   "(default: $MLFLOW_BACKEND_STORE_URI)")
+    p.add_argument("--artifacts-destination", default="./mlartifacts",
+                   help="artifact store the server proxies: a directory or s3://bucket/prefix")
+    p.add_argument("--host", default="127.0.0.1", help="bind address (0.0.0.0: every interface)")
+    p.add_argument("--port", type=int, default=5000)
+    p.add_argument("--workers", type=int, default=None, help="server processes (MLflow default: 4)")
+    p.add_argument("--print-only", action="store_true",
+                   help="print the command (password hidden); check and start nothing")
+    p.set_defaults(fn=cmd_mlflow_server)
+
     p = sub.add_parser("demo", help="quickstart main job: profile, train cpu-demo, compare baselines")
     _add_config_args(p, default="cpu-demo")
     _add_run_args(p)
@@ -355,6 +465,9 @@ def main(argv: list[str] | None = None) -> int:
     args.preset_given = "--preset" in argv
     try:
         return args.fn(args)
+    except KeyboardInterrupt:
+        print("occprophet: interrupted", file=sys.stderr)
+        return 130
     except ConfigError as err:
         print(f"occprophet: {err}", file=sys.stderr)
         return 2

@@ -66,8 +66,11 @@ class WorkerLoop:
             return
         self.tracker = RunTracker(uri, experiment=self.spec.get("experiment", "occprophet"),
                                   system_metrics=self.spec.get("system_metrics", True))
+        assigned = ray.get_runtime_context().get_assigned_resources()  # what Ray scheduled us on
         tags = {"occprophet.storage": self.spec.get("storage", ""),
-                "occprophet.workers": str(self.world_size), **self.spec.get("tags", {})}
+                "occprophet.workers": str(self.world_size),
+                "occprophet.worker_resources": ", ".join(f"{v:g} {k}" for k, v in sorted(assigned.items())),
+                **self.spec.get("tags", {})}
         self.tracker.start(self.spec["name"], self.cfg, tags=tags,
                            parent_run_id=self.spec.get("parent_run_id"))
         self.tracker.log_config(self.cfg)

@@ -72,6 +72,12 @@ def _set_rng_state(state: dict[str, Any]) -> None:
     random.setstate(state["python"])
 
 
+def schedule_steps(t, samples_per_rank: int) -> tuple[int, int, int]:
+    """(steps per epoch, total steps, steps between validations) of a run."""
+    steps_per_epoch = samples_per_rank // t.batch_size
+    return steps_per_epoch, t.max_steps or t.epochs * steps_per_epoch, t.val_every or steps_per_epoch
+
+
 def _world() -> tuple[int, int]:
     if dist.is_available() and dist.is_initialized():
         return dist.get_rank(), dist.get_world_size()
@@ -111,9 +117,8 @@ class TrainRunner:
         if self.sampler.per_rank < t.batch_size:
             raise ValueError(f"train split has {len(self.train_set)} sequences: fewer than "
                              f"{t.batch_size} per worker for {self.world_size} workers")
-        self.steps_per_epoch = self.sampler.per_rank // t.batch_size
-        self.total_steps = t.max_steps or t.epochs * self.steps_per_epoch
-        self.val_every = t.val_every or self.steps_per_epoch
+        self.steps_per_epoch, self.total_steps, self.val_every = schedule_steps(
+            t, self.sampler.per_rank)
 
         self.optimizer = build_optimizer(self.model, t)
         self.scheduler = build_scheduler(self.optimizer, self.steps_per_epoch, t)

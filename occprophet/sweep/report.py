@@ -1,0 +1,227 @@
+"""The paper-style table of a sweep, built from MLflow alone (the parent run and its children).
+
+One row per variant (grid) or per trial (search): params M and MACs G from the profiler, the
+final validation IoU_c / IoU_f / ~IoU_f of GMO as mean ± std over the seeds, the delta of the
+mean ~IoU_f against the reference row, and the paper's figures where the spec gives them.
+``occprophet report --sweep-run ID`` rebuilds it from any tracking store the runs live in.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+import statistics
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+#: (column, MLflow key of the child run, kind): final validation values of GMO
+METRICS = (("IoU_c", "val/iou_c/gmo"), ("IoU_f", "val/iou_f/gmo"), ("~IoU_f", "val/iou_f_pooled/gmo"))
+
+
+def _children(client, parent) -> list:
+    from ..tracking import PARENT_TAG
+
+    runs, token = [], None
+    while True:
+        page = client.search_runs([parent.info.experiment_id],
+                                  f"tags.`{PARENT_TAG}` = '{parent.info.run_id}'",
+                                  max_results=1000, page_token=token)
+        runs.extend(page)
+        token = page.token
+        if not token:
+            return runs
+
+
+def _spec_of(client, parent) -> dict[str, Any]:
+    """The resolved spec the sweep logged (``config.yaml`` of the parent run)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            path = client.download_artifacts(parent.info.run_id, "config.yaml", tmp)
+        except Exception:  # noqa: BLE001 - a foreign parent run: the table still builds
+            return {}
+        return yaml.safe_load(Path(path).read_text()) or {}
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    if not values:
+        return math.nan, math.nan
+    return statistics.fmean(values), statistics.stdev(values) if len(values) > 1 else 0.0
+
+
+def build_table(uri: str, parent_run_id: str) -> dict[str, Any]:
+    """The table of the sweep whose MLflow parent run is ``parent_run_id``."""
+    from mlflow import MlflowClient
+
+    from .run import LABEL_TAG, SEED_TAG, STOPPED_TAG, VARIANT_TAG
+
+    client = MlflowClient(uri)
+    parent = client.get_run(parent_run_id)
+    spec = _spec_of(client, parent)
+    variants = {v["name"]: v for v in spec.get("variants", [])}
+    order = list(variants)
+    groups: dict[str, list] = {}
+    for run in _children(client, parent):
+        variant = run.data.tags.get(VARIANT_TAG, run.info.run_name)
+        groups.setdefault(variant, []).append(run)
+    order += sorted(k for k in groups if k not in variants)
+    reference = spec.get("reference") or (order[0] if order else None)
+
+    rows = []
+    for variant in [v for v in order if groups.get(v)]:  # rows a --only sweep did not run: none
+        runs = sorted(groups[variant], key=lambda r: int(r.data.tags.get(SEED_TAG, 0)))
+        finished = [r for r in runs if r.info.status == "FINISHED"]
+        first = (finished or runs or [None])[0]
+        params = first.data.params if first is not None else {}
+        row: dict[str, Any] = {
+            "variant": variant,
+            "label": (variants.get(variant, {}).get("label")
+                      or (first.data.tags.get(LABEL_TAG) if first is not None else None) or variant),
+            "runs": len(runs), "finished": len(finished),
+            "stopped_early": sum(r.data.tags.get(STOPPED_TAG) == "true" for r in runs),
+            "seeds": [int(r.data.tags.get(SEED_TAG, -1)) for r in finished],
+            "params_m": _float(params.get("complexity.params_m")),
+            "macs_g": _float(params.get("complexity.macs_g")),
+            "run_ids": [r.info.run_id for r in runs],
+            "searched": {k.removeprefix("occprophet.sweep_param."): v
+                         for k, v in (first.data.tags.items() if first is not None else [])
+                         if k.startswith("occprophet.sweep_param.")},
+            "paper": variants.get(variant, {}).get("paper", {}),
+        }
+        for column, key in METRICS:
+            values = [r.data.metrics[key] for r in finished if key in r.data.metrics]
+            row[column] = _mean_std(values)
+        rows.append(row)
+    ref = next((r for r in rows if r["variant"] == reference), None)
+    for row in rows:
+        base = ref["~IoU_f"][0] if ref else math.nan
+        row["delta"] = row["~IoU_f"][0] - base
+    return {"sweep": parent.data.tags.get("occprophet.sweep", parent.info.run_name),
+            "parent_run_id": parent_run_id, "metric": spec.get("metric"), "reference": reference,
+            "description": spec.get("description", ""), "rows": rows}
+
+
+def _float(text: Any) -> float:
+    try:
+        return float(text)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def _pm(mean_std: tuple[float, float], n: int) -> str:
+    mean, std = mean_std
+    if mean != mean:
+        return "-"
+    return f"{mean:.2f} ± {std:.2f}" if n > 1 else f"{mean:.2f}"
+
+
+def _num(value: Any, fmt: str) -> str:
+    return "-" if value is None or value != value else format(value, fmt)
+
+
+def _paper_columns(table: dict[str, Any]) -> list[str]:
+    keys = {k for row in table["rows"] for k in row["paper"]}
+    return [k for k in ("params_m", "macs_g", "iou_f_pooled") if k in keys]
+
+
+_PAPER_HEADER = {"params_m": "paper params M", "macs_g": "paper MACs G", "iou_f_pooled": "paper ~IoU_f"}
+
+
+def to_markdown(table: dict[str, Any]) -> str:
+    paper = _paper_columns(table)
+    searched = sorted({k for row in table["rows"] for k in row["searched"]})
+    header = (["variant", "runs", "params M", "MACs G", "IoU_c", "IoU_f", "~IoU_f",
+               f"Δ~IoU_f vs {table['reference']}"] + searched + [_PAPER_HEADER[k] for k in paper])
+    lines = [f"Sweep `{table['sweep']}` (MLflow parent run {table['parent_run_id']}): "
+             "GMO, final validation, mean ± std over seeds", "",
+             "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for row in table["rows"]:
+        n = row["finished"]
+        runs = f"{n}/{row['runs']}" + (f" ({row['stopped_early']} stopped)" if row["stopped_early"] else "")
+        cells = [row["label"], runs, _num(row["params_m"], ".2f"), _num(row["macs_g"], ".1f"),
+                 *(_pm(row[c], n) for c, _ in METRICS),
+                 "-" if row["delta"] != row["delta"] else f"{row['delta']:+.2f}"]
+        cells += [row["searched"].get(k, "-") for k in searched]
+        cells += [_num(row["paper"].get(k), ".2f" if k == "iou_f_pooled" else ".0f") for k in paper]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def to_csv(table: dict[str, Any]) -> str:
+    out = io.StringIO()
+    searched = sorted({k for row in table["rows"] for k in row["searched"]})
+    fields = (["variant", "label", "runs", "finished", "stopped_early", "seeds", "params_m", "macs_g"]
+              + [f"{c}_{s}" for c, _ in METRICS for s in ("mean", "std")] + ["delta_iou_f_pooled"]
+              + searched + [f"paper_{k}" for k in _paper_columns(table)] + ["run_ids"])
+    writer = csv.DictWriter(out, fieldnames=fields)
+    writer.writeheader()
+    for row in table["rows"]:
+        record = {k: row[k] for k in ("variant", "label", "runs", "finished", "stopped_early",
+                                      "params_m", "macs_g")}
+        record["seeds"] = " ".join(map(str, row["seeds"]))
+        for c, _ in METRICS:
+            record[f"{c}_mean"], record[f"{c}_std"] = row[c]
+        record["delta_iou_f_pooled"] = row["delta"]
+        record.update({k: row["searched"].get(k, "") for k in searched})
+        record.update({f"paper_{k}": row["paper"].get(k, "") for k in _paper_columns(table)})
+        record["run_ids"] = " ".join(row["run_ids"])
+        writer.writerow(record)
+    return out.getvalue()
+
+
+def figure(table: dict[str, Any]):
+    """~IoU_f per row (mean ± std, paper marked) and ~IoU_f against MACs (the efficiency view)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = table["rows"]
+    labels = [r["label"] for r in rows]
+    means = [r["~IoU_f"][0] for r in rows]
+    stds = [r["~IoU_f"][1] for r in rows]
+    fig, (bars, frontier) = plt.subplots(1, 2, figsize=(11, 4.2))
+    x = range(len(rows))
+    bars.bar(x, [m if m == m else 0 for m in means], yerr=[s if s == s else 0 for s in stds],
+             color="#8c6bb1", capsize=4, label="this sweep (mean ± std)")
+    paper = [r["paper"].get("iou_f_pooled") for r in rows]
+    if any(p is not None for p in paper):
+        bars.scatter([i for i, p in zip(x, paper) if p is not None],
+                     [p for p in paper if p is not None], marker="_", s=600, color="black",
+                     label="paper")
+    bars.set_xticks(list(x), labels, rotation=20, ha="right")
+    bars.set_ylabel("~IoU_f GMO (%)")
+    bars.set_title(f"{table['sweep']}")
+    bars.legend(fontsize=8)
+    for r, m in zip(rows, means):
+        if r["macs_g"] == r["macs_g"] and m == m:
+            frontier.scatter(r["macs_g"], m, s=40 + (r["params_m"] if r["params_m"] == r["params_m"] else 0))
+            frontier.annotate(r["label"], (r["macs_g"], m), fontsize=8, xytext=(4, 4),
+                              textcoords="offset points")
+    frontier.set_xlabel("MACs (G)")
+    frontier.set_ylabel("~IoU_f GMO (%)")
+    frontier.set_title("accuracy vs compute (marker size ~ params)")
+    fig.tight_layout()
+    return fig
+
+
+def publish_table(table: dict[str, Any], directory: str | Path, tracker=None) -> dict[str, str]:
+    """Write ``table.md|csv|png`` to ``directory`` (and to the parent run's ``table/``)."""
+    import matplotlib.pyplot as plt
+
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    paths = {"markdown": directory / "table.md", "csv": directory / "table.csv",
+             "plot": directory / "table.png"}
+    paths["markdown"].write_text(to_markdown(table))
+    paths["csv"].write_text(to_csv(table))
+    fig = figure(table)
+    fig.savefig(paths["plot"], dpi=120)
+    plt.close(fig)
+    if tracker is not None:
+        for path in paths.values():
+            tracker.client.log_artifact(tracker.run_id, str(path), "table")
+    return {k: str(v) for k, v in paths.items()}

@@ -1,0 +1,288 @@
+"""Sweeps: spec validation, the table maths on a real MLflow store, and real Ray Tune sweeps
+(component table on cpu-smoke with mock GPUs, report rebuilt from MLflow, interrupted resume)."""
+
+import csv
+import io
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from mlflow import MlflowClient
+
+from occprophet.model.variants import COMPONENT_VARIANTS
+from occprophet.sweep import (SweepPlan, SweepSettings, SweepSpecError, build_table, load_spec,
+                              run_sweep, to_csv, to_markdown)
+from occprophet.sweep.run import fitting_trials, trial_resources
+from occprophet.tracking import PARENT_TAG, STARTS_TAG, RunTracker
+from occprophet.train.service import RunSpec
+
+REPO = Path(__file__).resolve().parents[1]
+SPACES = REPO / "tune_spaces"
+SHRINK = ["data.train_sequences=8", "data.val_sequences=2", "train.max_steps=2",
+          "train.val_every=2", "train.log_every=2", "train.warmup_iters=1", "train.figures=false"]
+
+
+def _write(tmp_path, text: str) -> Path:
+    path = tmp_path / "spec.yaml"
+    path.write_text(text)
+    return path
+
+
+# ----------------------------------------------------------------------------- specs
+
+def test_shipped_specs_validate_and_compose_every_trial_at_paper_and_cpu_size():
+    names = sorted(p.stem for p in SPACES.glob("*.yaml"))
+    assert names == ["components", "downsample_depth", "forecaster", "hpo", "representation"]
+    for path in SPACES.glob("*.yaml"):
+        spec = load_spec(path)
+        assert spec.preset == "paper-r18" and spec.metric == "val/iou_f_pooled/gmo"
+        for preset in (None, "cpu-smoke"):
+            SweepPlan(spec=spec, source=str(path), preset=preset).check()
+
+
+def test_component_spec_rows_are_the_registered_component_variants():
+    spec = load_spec(SPACES / "components.yaml")
+    assert {v.name: v.set for v in spec.variants} == COMPONENT_VARIANTS
+    assert [v.paper["iou_f_pooled"] for v in spec.variants] == [28.24, 27.25, 27.50, 27.44, 26.07]
+
+
+def test_trial_config_composition_order(tmp_path):
+    spec = load_spec(SPACES / "representation.yaml")
+    plan = SweepPlan(spec=spec, source="x", overrides=["model.voxel_channels=16"])
+    cfg = plan.trial_config("tpv", seed=5)
+    assert (cfg.model.representation, cfg.model.forecaster, cfg.train.seed) == ("tpv", "linear", 5)
+    assert cfg.train.epochs == 24 and cfg.model.voxel_channels == 16  # budget, then --set
+    demo = SweepPlan(spec=spec, source="x", preset="cpu-demo").trial_config("bev", seed=2)
+    assert demo.train.epochs == 2  # a replacement preset keeps its own schedule
+    later = SweepPlan(spec=spec, source="x", overrides=["model.representation=bev"])
+    assert later.trial_config("tpv", 2).model.representation == "bev"  # --set wins
+
+
+@pytest.mark.parametrize("body, needle", [
+    ("name: s\npreset: cpu-smoke\nvariants: [{name: a, set: {model.observr: false}}]\n",
+     "variant 'a'"),
+    ("name: s\npreset: cpu-smoke\nvariants: [{name: a, set: {model.forecaster: cubic}}]\n",
+     "cubic"),
+    ("name: s\npreset: nope\nvariants: [{name: a}]\n", "nope"),
+    ("name: s\npreset: cpu-smoke\nvariants: [{name: a}, {name: a}]\n", "unique"),
+    ("name: s\npreset: cpu-smoke\nreference: b\nvariants: [{name: a}]\n", "reference 'b'"),
+    ("name: s\npreset: cpu-smoke\nvariants: [{name: a}]\nbudgett: {epochs: 1}\n", "budgett"),
+    ("name: s\npreset: cpu-smoke\nsearch: {algorithm: optuna}\n", "needs a 'space'"),
+    ("name: s\npreset: cpu-smoke\nsearch: {algorithm: optuna}\nspace: {train.lr: {lognormal: [1, 2]}}\n",
+     "lognormal"),
+    ("name: s\npreset: cpu-smoke\nsearch: {algorithm: random}\nspace: {train.lr: {uniform: [2, 1]}}\n",
+     "low < high"),
+    ("name: s\npreset: cpu-smoke\nsearch: {algorithm: random}\nspace: {train.lr: {choice: [-1]}}\n",
+     "space.train.lr value -1"),
+    ("name: s\npreset: cpu-smoke\nvariants: [{name: 'a b'}]\n", "'a b'"),
+    ("name: s\npreset: cpu-smoke\nvariants: [{name: a, paper: {iou: 3}}]\n", "iou"),
+])
+def test_bad_specs_fail_naming_the_file_key_and_value(tmp_path, body, needle):
+    path = _write(tmp_path, body)
+    with pytest.raises(SweepSpecError) as err:
+        SweepPlan(spec=load_spec(path), source=str(path)).check()
+    assert str(path) in str(err.value) and needle in str(err.value)
+
+
+def test_sweep_cli_errors_are_one_line(tmp_path):
+    def run(*args):
+        return subprocess.run([sys.executable, "-m", "occprophet.cli", "sweep", *args],
+                              capture_output=True, text=True, cwd=tmp_path, timeout=120)
+
+    missing = run(str(tmp_path / "missing.yaml"))
+    assert missing.returncode == 2 and "missing.yaml not found" in missing.stderr
+    only = run(str(SPACES / "components.yaml"), "--only", "full", "bogus", "--print-plan")
+    assert only.returncode == 2 and "--only bogus: no such variant" in only.stderr
+    plan = run(str(SPACES / "components.yaml"), "--preset", "cpu-smoke", "--print-plan")
+    rows = yaml.safe_load(plan.stdout)
+    assert plan.returncode == 0 and [r["variant"] for r in rows] == list(COMPONENT_VARIANTS)
+    assert rows[4]["changes"] == {"model.observer": False, "model.forecaster": "linear",
+                                  "model.refiner": False}
+
+
+def test_resources_per_trial_and_how_many_fit():
+    run = RunSpec(workers=2, cpus_per_worker=1, gpus_per_worker=1)
+    assert trial_resources(run, 0) == {"CPU": 2, "GPU": 2}
+    mock = run.model_copy(update={"mock_gpu": True})
+    assert trial_resources(mock, 0.5) == {"CPU": 2.5, "MOCK_GPU": 2}
+    assert fitting_trials({"CPU": 2, "GPU": 2}, {"CPU": 16, "GPU": 8}) == 4
+    assert fitting_trials({"CPU": 2, "GPU": 2}, {"CPU": 16}) == 0
+    assert fitting_trials({"CPU": 1}, {"CPU": 2.0}) == 2
+
+
+# ----------------------------------------------------------------------------- table
+
+def test_table_means_stds_and_deltas_from_mlflow_runs(tmp_path):
+    """Children logged the way trials log them; the table is computed from MLflow alone."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    spec = load_spec(SPACES / "components.yaml")
+    parent = RunTracker(uri, system_metrics=False)
+    parent.start("sweep-x", None, tags={"occprophet.sweep": "sweep-x"})
+    parent.log_config(spec)
+    values = {("full", 1): 30.0, ("full", 2): 34.0, ("no-all", 1): 20.0, ("no-all", 2): 21.0}
+    for (variant, seed), score in values.items():
+        child = RunTracker(uri, system_metrics=False)
+        child.start(f"sweep-x-{variant}-s{seed}", None, parent_run_id=parent.run_id,
+                    tags={"occprophet.sweep_variant": variant, "occprophet.sweep_seed": seed})
+        child._log_params({"complexity.params_m": "70.5" if variant == "full" else "39.5",
+                           "complexity.macs_g": "1768" if variant == "full" else "957"})
+        child.log_metrics({"val/iou_f_pooled/gmo": score, "val/iou_c/gmo": score + 10,
+                           "val/iou_f/gmo": score - 1}, step=2)
+        child.end("FINISHED")
+    killed = RunTracker(uri, system_metrics=False)
+    killed.start("sweep-x-no-refiner-s1", None, parent_run_id=parent.run_id,
+                 tags={"occprophet.sweep_variant": "no-refiner", "occprophet.sweep_seed": 1,
+                       "occprophet.sweep_stopped_early": "true"})
+    killed.log_metrics({"val/iou_f_pooled/gmo": 99.0}, step=1)
+    killed.end("KILLED")
+    parent.end("FINISHED")
+
+    table = build_table(uri, parent.run_id)
+    rows = {r["variant"]: r for r in table["rows"]}
+    assert list(rows) == ["full", "no-refiner", "no-all"]  # spec order, rows without runs dropped
+    assert rows["full"]["~IoU_f"] == pytest.approx((32.0, 2.8284271))
+    assert rows["no-all"]["IoU_c"] == pytest.approx((30.5, 0.7071068))
+    assert rows["no-all"]["delta"] == pytest.approx(-11.5) and rows["full"]["delta"] == 0
+    assert rows["no-refiner"]["finished"] == 0 and rows["no-refiner"]["stopped_early"] == 1
+    assert rows["no-refiner"]["~IoU_f"][0] != rows["no-refiner"]["~IoU_f"][0]  # NaN: not finished
+    assert rows["full"]["params_m"] == 70.5 and rows["no-all"]["seeds"] == [1, 2]
+    markdown = to_markdown(table)
+    assert "| OccProphet | 2/2 | 70.50 | 1768.0 | 42.00 ± 2.83 | 31.00 ± 2.83 | 32.00 ± 2.83 | +0.00 |" \
+        " 28.24 |" in markdown
+    assert "| w/o Refiner | 0/1 (1 stopped) |" in markdown
+    records = list(csv.DictReader(io.StringIO(to_csv(table))))
+    assert float(records[2]["~IoU_f_mean"]) == 20.5 and records[2]["paper_iou_f_pooled"] == "26.07"
+
+
+# ----------------------------------------------------------------------------- real Ray Tune
+
+@pytest.fixture(scope="module")
+def cluster():
+    import ray
+
+    os.environ.setdefault("RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS", "0")
+    # two mock GPUs: the specs' GPU requests schedule exactly as on a 2-GPU node
+    ray.init(address="local", num_cpus=2, resources={"MOCK_GPU": 2},
+             object_store_memory=256 * 2**20, include_dashboard=True, log_to_driver=False,
+             dashboard_host="127.0.0.1")
+    yield ray.get_runtime_context().gcs_address
+    ray.shutdown()
+
+
+@pytest.fixture(scope="module")
+def components(cluster, tmp_path_factory):
+    """components.yaml shrunk to cpu-smoke: 5 trials, 1 worker (1 CPU + 1 mock GPU) each."""
+    root = tmp_path_factory.mktemp("sweep")
+    uri = f"sqlite:///{root / 'mlflow.db'}"
+    plan = SweepPlan(spec=load_spec(SPACES / "components.yaml"), source=str(SPACES / "components.yaml"),
+                     preset="cpu-smoke", overrides=SHRINK)
+    settings = SweepSettings(storage=str(root / "sweeps"), tracking_uri=uri, workers=1,
+                             cpus_per_worker=1, mock_gpu=True, max_failures=0, system_metrics=False)
+    return run_sweep(plan, settings), uri, root
+
+
+@pytest.mark.slow
+def test_component_sweep_logs_five_children_under_one_parent_and_the_table(components):
+    summary, uri, _ = components
+    assert summary["status"] == "FINISHED" and summary["errors"] == [] and summary["trials"] == 5
+    client = MlflowClient(uri)
+    parent = client.get_run(summary["parent_run_id"])
+    assert parent.info.status == "FINISHED" and parent.data.tags["occprophet.role"] == "sweep"
+    assert parent.data.params["sweep.name"] == "components"
+    children = client.search_runs([parent.info.experiment_id],
+                                  f"tags.`{PARENT_TAG}` = '{parent.info.run_id}'")
+    by_variant = {c.data.tags["occprophet.sweep_variant"]: c for c in children}
+    assert sorted(by_variant) == sorted(COMPONENT_VARIANTS) and len(children) == 5
+    for variant, sets in COMPONENT_VARIANTS.items():
+        child = by_variant[variant]
+        assert child.info.status == "FINISHED"
+        assert child.data.run_name == f"{summary['name']}-{variant}-s2"
+        expected = {"model.observer": "True", "model.forecaster": "conditional", "model.refiner": "True",
+                    **{k: str(v) for k, v in sets.items()}}
+        assert {k: child.data.params[k] for k in expected} == expected
+        assert child.data.params["train.max_steps"] == "2" and child.data.params["preset"] == "cpu-smoke"
+        assert "val/iou_f_pooled/gmo" in child.data.metrics and "val/iou_c/gmo" in child.data.metrics
+        assert float(child.data.params["complexity.params_m"]) > 0
+        # the spec asks 1 GPU per worker; --mock-gpu scheduled it as MOCK_GPU on this CPU box
+        assert child.data.tags["occprophet.worker_resources"] == "1 CPU, 1 MOCK_GPU"
+    params = {v: float(by_variant[v].data.params["complexity.params_m"]) for v in by_variant}
+    assert params["no-all"] < params["no-observer"] < params["full"]
+    artifacts = {a.path for a in client.list_artifacts(parent.info.run_id, "table")}
+    assert artifacts == {"table/table.md", "table/table.csv", "table/table.png"}
+    rows = {r["variant"]: r for r in summary["table"]["rows"]}
+    assert rows["full"]["params_m"] == params["full"] and rows["full"]["delta"] == 0
+    assert rows["no-all"]["delta"] == pytest.approx(rows["no-all"]["~IoU_f"][0] - rows["full"]["~IoU_f"][0])
+    assert Path(summary["files"]["plot"]).stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_report_rebuilds_the_table_from_mlflow_alone(components, tmp_path):
+    summary, uri, _ = components
+    out = subprocess.run([sys.executable, "-m", "occprophet.cli", "report", "--sweep-run",
+                          summary["parent_run_id"], "--mlflow-uri", uri, "--out", str(tmp_path)],
+                         capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    logged = MlflowClient(uri).download_artifacts(summary["parent_run_id"], "table/table.csv",
+                                                  str(tmp_path / "dl"))
+    assert (tmp_path / "table.csv").read_text() == Path(logged).read_text()
+    assert "| w/o All | 1/1 |" in out.stdout
+
+
+def _children(uri, parent_run_id):
+    client = MlflowClient(uri)
+    parent = client.get_run(parent_run_id)
+    return client.search_runs([parent.info.experiment_id], f"tags.`{PARENT_TAG}` = '{parent_run_id}'")
+
+
+@pytest.mark.slow
+def test_interrupted_sweep_resumes_without_rerunning_finished_trials(cluster, tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    args = [sys.executable, "-m", "occprophet.cli", "sweep", str(SPACES / "components.yaml"),
+            "--preset", "cpu-smoke", "--only", "full", "no-all", "--address", cluster,
+            "--storage", str(tmp_path / "sweeps"), "--mlflow-uri", uri, "--workers", "1",
+            "--cpus-per-worker", "1", "--gpus-per-worker", "0", "--max-concurrent", "1",
+            "--max-failures", "0", *sum((["--set", s] for s in SHRINK if "max_steps" not in s), []),
+            "--max-steps", "4"]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    with open(tmp_path / "first.log", "w") as log:
+        first = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, cwd=tmp_path, env=env)
+        deadline = time.time() + 240
+        parent_id = None
+        while time.time() < deadline and first.poll() is None:  # wait: one trial done, one running
+            runs = MlflowClient(uri).search_runs(
+                [e.experiment_id for e in MlflowClient(uri).search_experiments()],
+                "tags.`occprophet.role` = 'sweep'") if (tmp_path / "mlflow.db").exists() else []
+            if runs:
+                parent_id = runs[0].info.run_id
+                kids = _children(uri, parent_id)
+                if any(k.info.status == "FINISHED" for k in kids) and len(kids) == 2:
+                    break
+            time.sleep(1)
+        assert parent_id is not None and first.poll() is None, (tmp_path / "first.log").read_text()[-3000:]
+        first.send_signal(signal.SIGINT)  # Ctrl-C on the sweep driver
+        assert first.wait(timeout=120) == 130, (tmp_path / "first.log").read_text()[-3000:]
+    kids = {k.data.tags["occprophet.sweep_variant"]: k for k in _children(uri, parent_id)}
+    done = next(v for v, k in kids.items() if k.info.status == "FINISHED")
+    cut = next(v for v in kids if v != done)
+    assert kids[cut].info.status == "KILLED" and MlflowClient(uri).get_run(parent_id).info.status == "KILLED"
+    done_dir = next((tmp_path / "sweeps").glob(f"*/train_runs/*-{done}-s2"))
+    before = sorted(p.name for p in done_dir.glob("checkpoint_step=*"))
+
+    again = subprocess.run(args + ["--resume"], capture_output=True, text=True, cwd=tmp_path,
+                           env=env, timeout=400)
+    assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-3000:]
+    kids = {k.data.tags["occprophet.sweep_variant"]: k for k in _children(uri, parent_id)}
+    assert len(_children(uri, parent_id)) == 2  # no duplicate child runs
+    assert kids[done].data.tags[STARTS_TAG] == "1"  # the finished trial was not re-run
+    assert sorted(p.name for p in done_dir.glob("checkpoint_step=*")) == before
+    assert kids[cut].info.status == "FINISHED" and int(kids[cut].data.tags[STARTS_TAG]) >= 2
+    assert MlflowClient(uri).get_run(parent_id).info.status == "FINISHED"
+    assert f"| {'OccProphet' if done == 'full' else 'w/o All'} | 1/1 |" in again.stdout
+    # without --resume the same command refuses to start over the existing sweep
+    fresh = subprocess.run(args, capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120)
+    assert fresh.returncode == 2 and "pass --resume" in fresh.stderr
