@@ -207,6 +207,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.print_plan:
         print(json.dumps(_sweep_plan_rows(plan), indent=2))
         return 0
+    if args.profile:
+        print(_sweep_complexity(plan))
+        return 0
     summary = run_sweep(plan, settings)
     from .sweep import to_markdown
     print(to_markdown(summary["table"]))
@@ -218,6 +221,21 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({k: v for k, v in summary.items() if k != "table"}, indent=2, default=str))
     return {"FINISHED": 0, "KILLED": 130}.get(summary["status"], 1)
+
+
+def _sweep_complexity(plan) -> str:
+    """Params / MACs of every row at the sweep's preset (meta device), next to the paper's."""
+    from .profiling import profile
+
+    lines = [f"{plan.spec.name} at {plan.preset or plan.spec.preset} (counted on the meta device)",
+             f"{'variant':24s} {'params M':>9s} {'paper':>6s} {'MACs G':>9s} {'paper':>6s}"]
+    for variant in plan.trial_variants:
+        report = profile(plan.trial_config(variant.name, plan.trial_seeds[0]))
+        paper = {k: f"{variant.paper[k]:.0f}" if k in variant.paper else "-"
+                 for k in ("params_m", "macs_g")}
+        lines.append(f"{variant.display:24s} {report['params_m']:9.3f} {paper['params_m']:>6s} "
+                     f"{report['macs_g']:9.1f} {paper['macs_g']:>6s}")
+    return "\n".join(lines)
 
 
 def _sweep_plan_rows(plan) -> list[dict]:
@@ -389,6 +407,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--only", nargs="+", default=[], metavar="VARIANT", help="run these rows only")
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="replace the spec's seeds")
     p.add_argument("--print-plan", action="store_true", help="print the trials, run nothing")
+    p.add_argument("--profile", action="store_true",
+                   help="print every row's params / MACs (paper size in seconds), run nothing")
     p.add_argument("--json", action="store_true", help="also print the summary as JSON")
     p.set_defaults(fn=cmd_sweep)
 

@@ -201,7 +201,7 @@ def test_component_sweep_logs_five_children_under_one_parent_and_the_table(compo
     for variant, sets in COMPONENT_VARIANTS.items():
         child = by_variant[variant]
         assert child.info.status == "FINISHED"
-        assert child.data.run_name == f"{summary['name']}-{variant}-s2"
+        assert child.info.run_name == f"{summary['name']}-{variant}-s2"
         expected = {"model.observer": "True", "model.forecaster": "conditional", "model.refiner": "True",
                     **{k: str(v) for k, v in sets.items()}}
         assert {k: child.data.params[k] for k in expected} == expected
@@ -249,6 +249,7 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(cluster, tm
             "--max-failures", "0", *sum((["--set", s] for s in SHRINK if "max_steps" not in s), []),
             "--max-steps", "4"]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
+    MlflowClient(uri).search_experiments()  # create the store now: polling must not race its migration
     with open(tmp_path / "first.log", "w") as log:
         first = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, cwd=tmp_path, env=env)
         deadline = time.time() + 240
@@ -256,7 +257,7 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(cluster, tm
         while time.time() < deadline and first.poll() is None:  # wait: one trial done, one running
             runs = MlflowClient(uri).search_runs(
                 [e.experiment_id for e in MlflowClient(uri).search_experiments()],
-                "tags.`occprophet.role` = 'sweep'") if (tmp_path / "mlflow.db").exists() else []
+                "tags.`occprophet.role` = 'sweep'")
             if runs:
                 parent_id = runs[0].info.run_id
                 kids = _children(uri, parent_id)

@@ -174,36 +174,50 @@ def to_csv(table: dict[str, Any]) -> str:
 
 
 def figure(table: dict[str, Any]):
-    """~IoU_f per row (mean ± std, paper marked) and ~IoU_f against MACs (the efficiency view)."""
+    """Three panels: ~IoU_f per row (mean ± std); the delta to the reference row next to the
+    paper's delta (the ordering, comparable even where the absolute level is not); ~IoU_f
+    against MACs (the efficiency view)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import numpy as np
 
     rows = table["rows"]
     labels = [r["label"] for r in rows]
-    means = [r["~IoU_f"][0] for r in rows]
-    stds = [r["~IoU_f"][1] for r in rows]
-    fig, (bars, frontier) = plt.subplots(1, 2, figsize=(11, 4.2))
-    x = range(len(rows))
-    bars.bar(x, [m if m == m else 0 for m in means], yerr=[s if s == s else 0 for s in stds],
-             color="#8c6bb1", capsize=4, label="this sweep (mean ± std)")
-    paper = [r["paper"].get("iou_f_pooled") for r in rows]
-    if any(p is not None for p in paper):
-        bars.scatter([i for i, p in zip(x, paper) if p is not None],
-                     [p for p in paper if p is not None], marker="_", s=600, color="black",
-                     label="paper")
-    bars.set_xticks(list(x), labels, rotation=20, ha="right")
-    bars.set_ylabel("~IoU_f GMO (%)")
-    bars.set_title(f"{table['sweep']}")
-    bars.legend(fontsize=8)
+    means = np.array([r["~IoU_f"][0] for r in rows], dtype=float)
+    stds = np.nan_to_num(np.array([r["~IoU_f"][1] for r in rows], dtype=float))
+    x = np.arange(len(rows))
+    fig, (level, delta, frontier) = plt.subplots(1, 3, figsize=(15, 4.4))
+
+    level.bar(x, np.nan_to_num(means), yerr=stds, color="#8c6bb1", capsize=4)
+    level.set_xticks(x, labels, rotation=20, ha="right")
+    level.set_ylabel("~IoU_f GMO (%)")
+    level.set_title(f"{table['sweep']}\nmean ± std over seeds")
+
+    ours = np.array([r["delta"] for r in rows], dtype=float)
+    ref = next((r for r in rows if r["variant"] == table["reference"]), None)
+    paper_ref = (ref or {}).get("paper", {}).get("iou_f_pooled")
+    paper = np.array([r["paper"].get("iou_f_pooled", np.nan) - paper_ref if paper_ref is not None
+                      else np.nan for r in rows], dtype=float)
+    width = 0.4 if np.isfinite(paper).any() else 0.8
+    delta.bar(x - (width / 2 if width < 0.8 else 0), np.nan_to_num(ours), width, yerr=stds,
+              color="#8c6bb1", capsize=3, label="this sweep")
+    if np.isfinite(paper).any():
+        delta.bar(x + width / 2, np.nan_to_num(paper), width, color="#bbbbbb", label="paper")
+    delta.axhline(0, color="black", lw=0.8)
+    delta.set_xticks(x, labels, rotation=20, ha="right")
+    delta.set_ylabel(f"Δ ~IoU_f vs {table['reference']} (points)")
+    delta.set_title("difference to the reference row")
+    delta.legend(fontsize=8)
+
     for r, m in zip(rows, means):
         if r["macs_g"] == r["macs_g"] and m == m:
-            frontier.scatter(r["macs_g"], m, s=40 + (r["params_m"] if r["params_m"] == r["params_m"] else 0))
-            frontier.annotate(r["label"], (r["macs_g"], m), fontsize=8, xytext=(4, 4),
-                              textcoords="offset points")
+            frontier.scatter(r["macs_g"], m, s=40)
+            frontier.annotate(f"{r['label']} ({r['params_m']:.1f} M)", (r["macs_g"], m), fontsize=8,
+                              xytext=(4, 4), textcoords="offset points")
     frontier.set_xlabel("MACs (G)")
     frontier.set_ylabel("~IoU_f GMO (%)")
-    frontier.set_title("accuracy vs compute (marker size ~ params)")
+    frontier.set_title("accuracy vs compute (params in brackets)")
     fig.tight_layout()
     return fig
 
