@@ -51,6 +51,7 @@ MLflow would store them, but they break sorting in the runs table and the scale 
 from __future__ import annotations
 
 import functools
+import json
 import logging
 import math
 import os
@@ -188,10 +189,21 @@ def _check_http(uri: str, timeout_s: float) -> None:
                     "MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD (basic auth) or "
                     f"MLFLOW_TRACKING_TOKEN (bearer) for the driver and the workers (they are {have} "
                     "here; pass them to the workers through runtime_env env_vars).") from None
+            if err.code >= 500 and path != "/health":  # /health never touches the database
+                raise TrackingError(
+                    f"MLflow server {uri} is up (health check passed) but its API fails: {what} "
+                    f"{url} answered HTTP {err.code} ({_http_error_detail(err)}). Its backend store "
+                    "(database) is probably down or misconfigured; see the server's log.") from None
             raise TrackingError(f"MLflow server {uri}: {what} {url} answered HTTP {err.code} "
                                 f"{err.reason}; is this an MLflow tracking server?") from None
         except (urllib.error.URLError, socket.timeout, TimeoutError, ConnectionError, OSError) as err:
             reason = getattr(err, "reason", err)
+            if path != "/health" and isinstance(reason, TimeoutError):
+                raise TrackingError(
+                    f"MLflow server {uri} is up (health check passed) but its API did not answer "
+                    f"within {timeout_s:g} s ({what} {url}). Its backend store (database) may be "
+                    "unreachable: a server process that first opens the store while the database "
+                    "is down retries for about 100 s; see the server's log.") from None
             raise TrackingError(
                 f"MLflow server {uri} is not reachable ({what} {url}: {reason}; timeout "
                 f"{timeout_s:g} s). Start it (e.g. `mlflow server --backend-store-uri "
@@ -200,6 +212,17 @@ def _check_http(uri: str, timeout_s: float) -> None:
                 "sqlite:///<workdir>/mlflow.db.") from None
         if status != 200:
             raise TrackingError(f"MLflow server {uri}: {what} {url} answered HTTP {status}, expected 200")
+
+
+def _http_error_detail(err: urllib.error.HTTPError) -> str:
+    """``ERROR_CODE: first line of the message`` of an MLflow error response, else its status."""
+    try:
+        body = err.read(4000).decode("utf-8", "replace")
+        payload = json.loads(body)
+        text = f"{payload.get('error_code', '')}: {payload.get('message', '')}".strip(": ")
+    except (OSError, ValueError, AttributeError):
+        text = ""
+    return (text.splitlines()[0][:300] if text else "") or str(err.reason)
 
 
 def _check_sqlite(uri: str) -> None:

@@ -12,6 +12,7 @@ import hashlib
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any, Literal
@@ -19,7 +20,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..config import Config
-from ..tracking import check_tracking, latest_run_by_name, resolve_tracking_uri
+from ..tracking import _first_line, check_tracking, latest_run_by_name, resolve_tracking_uri
 
 #: quiet, deterministic Ray defaults for our processes (users can override in the environment)
 RAY_ENV_DEFAULTS = {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_USAGE_STATS_ENABLED": "0",
@@ -149,7 +150,13 @@ def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
     scored = [(c, m) for c, m in (getattr(result, "best_checkpoints", None) or [])
               if isinstance(m.get(SCORE_METRIC), (int, float)) and m[SCORE_METRIC] == m[SCORE_METRIC]]
     best = max(scored, key=lambda cm: cm[1][SCORE_METRIC]) if scored else None
-    run = latest_run_by_name(spec.tracking_uri, spec.experiment, spec.name)
+    try:
+        run = latest_run_by_name(spec.tracking_uri, spec.experiment, spec.name)
+    except Exception as err:  # noqa: BLE001 - the store went away during training (degraded
+        # tracking, see occprophet.tracking): the trained checkpoints still get their summary
+        print(f"warning: MLflow run {spec.name!r} not looked up in {spec.tracking_uri}: "
+              f"{type(err).__name__}: {_first_line(err)}", file=sys.stderr, flush=True)
+        run = None
     return {
         "name": spec.name,
         "storage": str(Path(result.path)) if result.path else None,
