@@ -174,19 +174,25 @@ def _env(**extra: str) -> dict[str, str]:
     return {**env, "RAY_USAGE_STATS_ENABLED": "0", "PYTHONUNBUFFERED": "1", **extra}
 
 
-def _train(args: list[str], tmp_path: Path, env: dict | None = None, timeout: float = 400,
-           **popen) -> subprocess.CompletedProcess:
-    return subprocess.run([*OCCPROPHET, "train", *args], cwd=tmp_path, env=env or _env(),
-                          capture_output=True, text=True, timeout=timeout, **popen)
+def _run(argv: list[str], cwd: Path, env: dict | None = None,
+         timeout: float = 400) -> subprocess.CompletedProcess:
+    """Run ``occprophet <argv>`` in its own process group, then kill whatever of the group is
+    left (an embedded Ray's raylet, GCS, workers share the driver's group)."""
+    proc = subprocess.Popen([*OCCPROPHET, *argv], cwd=cwd, env=env or _env(), text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    finally:
+        _kill_group(proc)
+    return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
 # ------------------------------------------------------------------------- failure messages
 
 def test_wrong_database_password_fails_clearly(postgres, tmp_path, capsys):
     wrong = "not-" + postgres.password
-    done = subprocess.run([*OCCPROPHET, "mlflow-server", "--backend-store-uri", postgres.uri(wrong),
-                           "--port", str(_free_port())],
-                          cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=120)
+    done = _run(["mlflow-server", "--backend-store-uri", postgres.uri(wrong), "--port",
+                 str(_free_port())], tmp_path, timeout=120)
     out = done.stdout + done.stderr
     assert done.returncode == 2, out
     assert "authentication failed" in out and f"user '{postgres.user}'" in out, out
@@ -210,8 +216,8 @@ def test_wrong_database_password_fails_clearly(postgres, tmp_path, capsys):
 def test_unreachable_tracking_server_fails_fast(tmp_path):
     uri = f"http://127.0.0.1:{_free_port()}"  # nothing listens there
     start = time.monotonic()
-    done = _train([*TINY, "--max-steps", "2", "--workers", "1", "--storage", str(tmp_path / "ray"),
-                   "--mlflow-uri", uri], tmp_path, timeout=120)
+    done = _run(["train", *TINY, "--max-steps", "2", "--workers", "1", "--storage",
+                 str(tmp_path / "ray"), "--mlflow-uri", uri], tmp_path, timeout=120)
     assert done.returncode == 2, done.stdout[-2000:] + done.stderr[-2000:]
     assert uri in done.stderr and "not reachable" in done.stderr
     assert time.monotonic() - start < 60  # before Ray starts
@@ -222,9 +228,9 @@ def test_unreachable_tracking_server_fails_fast(tmp_path):
 
 def test_training_logs_over_http_into_postgres(server, postgres, tmp_path):
     url, root = server
-    done = _train([*TINY, "--max-steps", "2", "--set", "train.val_every=2", "--workers", "1",
-                   "--name", "over-http", "--storage", str(tmp_path / "ray"), "--mlflow-uri", url],
-                  tmp_path)
+    done = _run(["train", *TINY, "--max-steps", "2", "--set", "train.val_every=2", "--workers", "1",
+                 "--name", "over-http", "--storage", str(tmp_path / "ray"), "--mlflow-uri", url],
+                tmp_path)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     client = MlflowClient(url)  # REST only: nothing reads the database or the files directly
     exp = client.get_experiment_by_name("occprophet")
@@ -252,17 +258,15 @@ def test_training_logs_over_http_into_postgres(server, postgres, tmp_path):
 
 def test_sweep_logs_parent_and_child_runs(server, tmp_path):
     url, _ = server
-    help_ = subprocess.run([*OCCPROPHET, "sweep", "--help"], capture_output=True, text=True,
-                           timeout=120, env=_env())
+    help_ = _run(["sweep", "--help"], tmp_path, timeout=120)
     if help_.returncode != 0:
         pytest.skip("`occprophet sweep` is not available yet: " + help_.stderr.strip()[-300:])
-    done = subprocess.run(
-        [*OCCPROPHET, "sweep", str(REPO / "tune_spaces" / "representation.yaml"), *TINY,
+    done = _run(
+        ["sweep", str(REPO / "tune_spaces" / "representation.yaml"), *TINY,
          "--only", "bev", "e4a", "--max-steps", "2", "--set", "train.val_every=2",
          "--workers", "1", "--cpus-per-worker", "1", "--gpus-per-worker", "0", "--max-concurrent", "2",
          "--name", "team-sweep",
-         "--storage", str(tmp_path / "sweeps"), "--mlflow-uri", url],
-        cwd=tmp_path, env=_env(), capture_output=True, text=True, timeout=600)
+         "--storage", str(tmp_path / "sweeps"), "--mlflow-uri", url], tmp_path, timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     client = MlflowClient(url)
     exp = client.get_experiment_by_name("occprophet")
