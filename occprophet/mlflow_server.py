@@ -37,6 +37,7 @@ should keep ``MLFLOW_HTTP_REQUEST_TIMEOUT`` short (training degrades to untracke
 
 from __future__ import annotations
 
+import errno
 import getpass
 import importlib.util
 import os
@@ -318,8 +319,8 @@ def _port_in_use(host: str, port: int) -> bool:
         s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             s.bind((host, port))
-        except OSError:
-            return True
+        except OSError as err:  # anything else (a name, a privileged port): mlflow reports it
+            return err.errno == errno.EADDRINUSE
     return False
 
 

@@ -148,6 +148,13 @@ def _kill_group(proc: subprocess.Popen) -> None:
     proc.wait(timeout=30)
 
 
+def _pgid(proc_dir: Path) -> int | None:
+    try:
+        return int((proc_dir / "stat").read_text().rsplit(")", 1)[1].split()[2])
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 @pytest.fixture(scope="module")
 def server(postgres, tmp_path_factory):
     root = tmp_path_factory.mktemp("mlflow-server")
@@ -163,7 +170,7 @@ def server(postgres, tmp_path_factory):
     except Exception:
         _kill_group(proc)
         pytest.fail("the MLflow server did not come up:\n" + (root / "server.log").read_text()[-3000:])
-    yield url, root
+    yield url, root, proc
     _kill_group(proc)
     log.close()
 
@@ -227,7 +234,7 @@ def test_unreachable_tracking_server_fails_fast(tmp_path):
 # ---------------------------------------------------------------- training and sweep over HTTP
 
 def test_training_logs_over_http_into_postgres(server, postgres, tmp_path):
-    url, root = server
+    url, root, proc = server
     done = _run(["train", *TINY, "--max-steps", "2", "--set", "train.val_every=2", "--workers", "1",
                  "--name", "over-http", "--storage", str(tmp_path / "ray"), "--mlflow-uri", url],
                 tmp_path)
@@ -254,10 +261,14 @@ def test_training_logs_over_http_into_postgres(server, postgres, tmp_path):
             cur.execute("SELECT status FROM runs WHERE run_uuid = %s", (run.info.run_id,))
             assert cur.fetchone() == ("FINISHED",)
     assert list((root / "artifacts").glob(f"*/{run.info.run_id}/artifacts/best_checkpoint/weights.pt"))
+    # the database password is in no server process's command line (it travels in the environment)
+    group = [d for d in Path("/proc").glob("[0-9]*") if _pgid(d) == proc.pid]
+    assert group and all(postgres.password not in (d / "cmdline").read_text(errors="replace")
+                         for d in group)
 
 
 def test_sweep_logs_parent_and_child_runs(server, tmp_path):
-    url, _ = server
+    url, _, _ = server
     help_ = _run(["sweep", "--help"], tmp_path, timeout=120)
     if help_.returncode != 0:
         pytest.skip("`occprophet sweep` is not available yet: " + help_.stderr.strip()[-300:])
@@ -288,7 +299,7 @@ def _checkpoints(run_dir: Path) -> list[int]:
 
 
 def test_database_outage_mid_run_degrades_tracking_not_training(server, postgres, tmp_path):
-    url, _ = server
+    url, _, _ = server
     storage = tmp_path / "ray"
     # fail a tracking call in seconds, not after MLflow's 7 retries with backoff
     env = _env(MLFLOW_HTTP_REQUEST_MAX_RETRIES="0", MLFLOW_HTTP_REQUEST_TIMEOUT="10")
