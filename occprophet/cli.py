@@ -196,7 +196,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
     plan = SweepPlan(spec=load_spec(args.spec), source=args.spec,
                      preset=args.preset, overrides=_train_overrides(args), only=args.only,
-                     seeds=args.seeds)
+                     seeds=args.seeds, samples=args.samples)
     settings = SweepSettings(
         name=args.name, storage=args.storage, tracking_uri=args.mlflow_uri,
         experiment=args.experiment, address=args.address, max_concurrent=args.max_concurrent,
@@ -406,6 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continue an interrupted sweep (finished trials are not re-run)")
     p.add_argument("--only", nargs="+", default=[], metavar="VARIANT", help="run these rows only")
     p.add_argument("--seeds", nargs="+", type=int, default=None, help="replace the spec's seeds")
+    p.add_argument("--samples", type=int, default=None, help="searched sweeps: replace num_samples")
     p.add_argument("--print-plan", action="store_true", help="print the trials, run nothing")
     p.add_argument("--profile", action="store_true",
                    help="print every row's params / MACs (paper size in seconds), run nothing")

@@ -19,7 +19,7 @@ from occprophet.sweep import (SweepPlan, SweepSettings, SweepSpecError, build_ta
                               run_sweep, to_csv, to_markdown)
 from occprophet.sweep.run import fitting_trials, trial_resources
 from occprophet.tracking import PARENT_TAG, STARTS_TAG, RunTracker
-from occprophet.train.service import RunSpec
+from occprophet.train.service import RunSpec, start_local_ray
 
 REPO = Path(__file__).resolve().parents[1]
 SPACES = REPO / "tune_spaces"
@@ -167,10 +167,7 @@ def cluster():
 
     os.environ.setdefault("RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS", "0")
     # two mock GPUs: the specs' GPU requests schedule exactly as on a 2-GPU node
-    ray.init(address="local", num_cpus=2, resources={"MOCK_GPU": 2},
-             object_store_memory=256 * 2**20, include_dashboard=True, log_to_driver=False,
-             dashboard_host="127.0.0.1")
-    yield ray.get_runtime_context().gcs_address
+    yield start_local_ray(2, resources={"MOCK_GPU": 2}, object_store_mb=256, log_to_driver=False)
     ray.shutdown()
 
 
@@ -287,3 +284,39 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(cluster, tm
     # without --resume the same command refuses to start over the existing sweep
     fresh = subprocess.run(args, capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120)
     assert fresh.returncode == 2 and "pass --resume" in fresh.stderr
+
+
+@pytest.mark.slow
+def test_hpo_sweep_samples_the_space_with_optuna_and_asha(cluster, tmp_path):
+    """hpo.yaml shrunk: Optuna proposes, ASHA may stop laggards after the first validation; a
+    stopped trial's workers are freed (the next trials start) and its child run is KILLED."""
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    spec = load_spec(SPACES / "hpo.yaml")
+    spec = spec.model_copy(update={"search": spec.search.model_copy(update={"grace_period": 1})})
+    plan = SweepPlan(spec=spec, source=str(SPACES / "hpo.yaml"), preset="cpu-smoke", samples=4,
+                     overrides=[s for s in SHRINK if "val_every" not in s and "max_steps" not in s]
+                     + ["train.max_steps=2", "train.val_every=1", "model.channels_per_head=8"])
+    settings = SweepSettings(storage=str(tmp_path / "sweeps"), tracking_uri=uri, workers=1,
+                             cpus_per_worker=1, gpus_per_worker=0, max_concurrent=1,
+                             max_failures=0, system_metrics=False)
+    summary = run_sweep(plan, settings)
+    assert summary["status"] == "FINISHED" and summary["errors"] == [] and summary["trials"] == 4
+    children = _children(uri, summary["parent_run_id"])
+    assert len(children) == 4
+    proposals = set()
+    for child in children:
+        tags, params = child.data.tags, child.data.params
+        lr, channels = float(params["train.lr"]), int(params["model.voxel_channels"])
+        assert 1e-4 <= lr <= 1e-3 and channels in (16, 32, 48)
+        assert params["model.window_size"] in ("5", "7")
+        assert tags["occprophet.sweep_param.train.lr"] == params["train.lr"]
+        if child.info.status == "KILLED":  # stopped by ASHA at its first validation
+            assert tags["occprophet.sweep_stopped_early"] == "true"
+        else:
+            assert child.info.status == "FINISHED" and tags["occprophet.sweep_stopped_early"] == "false"
+            assert [m.step for m in MlflowClient(uri).get_metric_history(
+                child.info.run_id, "val/iou_f_pooled/gmo")] == [1, 2]
+        proposals.add((lr, channels, params["model.window_size"]))
+    assert len(proposals) == 4  # four distinct proposals
+    rows = summary["table"]["rows"]
+    assert len(rows) == 4 and all("train.lr" in r["searched"] for r in rows)

@@ -142,12 +142,13 @@ def _tune_config(plan: SweepPlan, max_concurrent: int, validations: int):
         search_alg = OptunaSearch(metric=spec.metric, mode=spec.mode, seed=spec.search.seed)
     if spec.search.scheduler == "asha":
         from ray.tune.schedulers import ASHAScheduler
-        scheduler = ASHAScheduler(time_attr="training_iteration", max_t=max(validations, 1),
+        # max_t one past the budget: ASHA never stops a trial that is finishing by itself
+        scheduler = ASHAScheduler(time_attr="training_iteration", max_t=validations + 1,
                                   grace_period=min(spec.search.grace_period, max(validations, 1)),
                                   reduction_factor=spec.search.reduction_factor)
     return tune.TuneConfig(
         metric=spec.metric, mode=spec.mode, search_alg=search_alg, scheduler=scheduler,
-        num_samples=1 if spec.is_grid else spec.search.num_samples,
+        num_samples=plan.num_samples,
         max_concurrent_trials=max_concurrent, reuse_actors=False,
         trial_name_creator=_trial_dir_name, trial_dirname_creator=_trial_dir_name)
 
@@ -218,8 +219,7 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
         experiment=settings.experiment, max_failures=settings.max_failures,
         system_metrics=settings.system_metrics)
     need = trial_resources(run, res.driver_cpus)
-    combos = len(plan.trial_variants) * len(plan.trial_seeds) if spec.is_grid else \
-        spec.search.num_samples * len(plan.trial_seeds)
+    combos = len(plan.trial_variants) * len(plan.trial_seeds) if spec.is_grid else plan.num_samples
     mock = math.ceil(need.get(MOCK_GPU, 0) * combos) if settings.mock_gpu else 0
     init_ray(settings.address, mock_gpus=mock)
     local = not (settings.address or os.environ.get("RAY_ADDRESS"))

@@ -234,6 +234,11 @@ class SweepPlan(BaseModel):
     overrides: list[str] = Field(default_factory=list)  # --set, --max-steps, --epochs
     only: list[str] = Field(default_factory=list)  # --only: a subset of the variants
     seeds: list[int] | None = None  # --seeds
+    samples: int | None = Field(None, ge=1)  # --samples: replaces search.num_samples
+
+    @property
+    def num_samples(self) -> int:
+        return 1 if self.spec.is_grid else (self.samples or self.spec.search.num_samples)
 
     @property
     def trial_seeds(self) -> list[int]:
@@ -261,7 +266,8 @@ class SweepPlan(BaseModel):
     def digest(self) -> str:
         """Identifies what the trials train (not how many run at once)."""
         payload = {"spec": self.spec.model_dump(mode="json"), "preset": self.preset,
-                   "overrides": self.overrides, "only": self.only, "seeds": self.trial_seeds}
+                   "overrides": self.overrides, "only": self.only, "seeds": self.trial_seeds,
+                   "samples": self.num_samples}
         return hashlib.sha1(json.dumps(payload, sort_keys=True).encode()).hexdigest()[:8]
 
     def default_name(self) -> str:

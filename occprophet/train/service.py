@@ -87,10 +87,32 @@ def init_ray(address: str | None, num_cpus: int | None = None, mock_gpus: int = 
     if address:
         ray.init(address=address, log_to_driver=True)
     else:
-        ray.init(address="local",  # a new embedded cluster, never a stale `ray start` one
-                 num_cpus=num_cpus or os.cpu_count(), object_store_memory=512 * 2**20,
-                 resources={MOCK_GPU: mock_gpus} if mock_gpus else None,
-                 log_to_driver=True, include_dashboard=True, dashboard_host="127.0.0.1")
+        start_local_ray(num_cpus or os.cpu_count() or 1,
+                        resources={MOCK_GPU: mock_gpus} if mock_gpus else None)
+
+
+def start_local_ray(num_cpus: int, resources: dict[str, float] | None = None,
+                    object_store_mb: int = 512, log_to_driver: bool = True) -> str:
+    """A new embedded single-node Ray (never a stale ``ray start`` one); returns its GCS address.
+
+    Ray Train's placement-group cleaner (which frees the workers of a trial Tune stopped) finds
+    its cluster through the state API, whose address defaults to ``/tmp/ray/ray_current_cluster``
+    (the last ``ray start``, possibly another or a dead cluster).  Fixing the dashboard port and
+    exporting it as ``RAY_API_SERVER_ADDRESS`` before the start gives every Ray process of this
+    cluster the right one.
+    """
+    import socket
+
+    import ray
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    os.environ["RAY_API_SERVER_ADDRESS"] = f"http://127.0.0.1:{port}"
+    ray.init(address="local", num_cpus=num_cpus, resources=resources,
+             object_store_memory=object_store_mb * 2**20, log_to_driver=log_to_driver,
+             include_dashboard=True, dashboard_host="127.0.0.1", dashboard_port=port)
+    return ray.get_runtime_context().gcs_address
 
 
 def worker_resources(spec: RunSpec) -> dict[str, float]:
