@@ -3,7 +3,6 @@ of jobs/train.py, and cleanup of exactly the processes this test started."""
 
 import os
 import secrets
-import signal
 import socket
 import subprocess
 import sys
@@ -12,6 +11,7 @@ from pathlib import Path
 
 import pytest
 from mlflow import MlflowClient
+from process_groups import stop_group
 
 pytestmark = pytest.mark.slow
 REPO = Path(__file__).resolve().parents[1]
@@ -47,22 +47,7 @@ def head(tmp_path):
     else:
         pytest.fail("the Ray head did not come up: " + (tmp_path / "head.log").read_text()[-2000:])
     yield address, env
-    # stop exactly what this test started: the `ray start --block` process group
-    os.killpg(proc.pid, signal.SIGTERM)
-    try:
-        proc.wait(timeout=60)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-    deadline = time.time() + 30
-    while time.time() < deadline:
-        try:
-            os.killpg(proc.pid, 0)  # raylet, GCS, dashboard... of this group still alive?
-        except ProcessLookupError:
-            break
-        time.sleep(1)
-    else:
-        os.killpg(proc.pid, signal.SIGKILL)
+    stop_group(proc)  # exactly what this test started: the `ray start --block` group
 
 
 def test_ray_job_submit_trains_on_the_cluster(head, tmp_path):

@@ -12,7 +12,6 @@ import os
 import re
 import secrets
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -22,6 +21,7 @@ from pathlib import Path
 
 import pytest
 from mlflow import MlflowClient
+from process_groups import stop_group
 
 from occprophet.cli import main
 from occprophet.mlflow_server import BackendStoreError, check_backend_store, wait_healthy
@@ -133,21 +133,6 @@ def postgres():
         shutil.rmtree(pg.root, ignore_errors=True)
 
 
-def _kill_group(proc: subprocess.Popen) -> None:
-    """Stop exactly the process group this module started (the server or a training)."""
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            pass
-    try:
-        os.killpg(proc.pid, signal.SIGKILL)  # children (uvicorn, raylet...) left in the group
-    except ProcessLookupError:
-        pass
-    proc.wait(timeout=30)
-
-
 def _pgid(proc_dir: Path) -> int | None:
     try:
         return int((proc_dir / "stat").read_text().rsplit(")", 1)[1].split()[2])
@@ -168,10 +153,10 @@ def server(postgres, tmp_path_factory):
     try:
         wait_healthy(url, timeout_s=120, proc=proc)
     except Exception:
-        _kill_group(proc)
+        stop_group(proc)
         pytest.fail("the MLflow server did not come up:\n" + (root / "server.log").read_text()[-3000:])
     yield url, root, proc
-    _kill_group(proc)
+    stop_group(proc)
     log.close()
 
 
@@ -190,7 +175,7 @@ def _run(argv: list[str], cwd: Path, env: dict | None = None,
     try:
         out, err = proc.communicate(timeout=timeout)
     finally:
-        _kill_group(proc)
+        stop_group(proc)
     return subprocess.CompletedProcess(proc.args, proc.returncode, out, err)
 
 
@@ -321,7 +306,7 @@ def test_database_outage_mid_run_degrades_tracking_not_training(server, postgres
         with pytest.raises(TrackingError, match="health check passed.*backend store"):
             check_tracking(url, timeout_s=10)
     finally:
-        _kill_group(proc)
+        stop_group(proc)
         log.close()
         if not postgres.running():
             postgres.start()

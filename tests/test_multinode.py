@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 from mlflow import MlflowClient
+from process_groups import stop_group
 
 pytestmark = pytest.mark.slow
 RAY = str(Path(sys.executable).parent / "ray")
@@ -79,31 +80,6 @@ def _short_dir(base: Path, name: str) -> Path:
         path = Path(tempfile.mkdtemp(prefix=f"ray-{name}-"))
     path.mkdir(parents=True, exist_ok=True)
     return path
-
-
-def _stop_group(proc: subprocess.Popen, sig: int = signal.SIGTERM) -> None:
-    """Stop exactly one process group this test started (a `ray start --block` and its raylet,
-    agents and workers, or the driver), escalating to SIGKILL."""
-    try:
-        os.killpg(proc.pid, sig)
-    except ProcessLookupError:
-        pass
-    try:
-        proc.wait(timeout=60)
-    except subprocess.TimeoutExpired:
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-    deadline = time.time() + 30
-    while time.time() < deadline:
-        try:
-            os.killpg(proc.pid, 0)  # any member still alive?
-        except ProcessLookupError:
-            return
-        time.sleep(0.5)
-    try:
-        os.killpg(proc.pid, signal.SIGKILL)
-    except ProcessLookupError:
-        pass
 
 
 class Cluster:
@@ -197,7 +173,7 @@ class Cluster:
                     # `ray start` gave up, typically because on a busy machine the node's
                     # dashboard agent missed the raylet's fixed 15-s port-file window: retry
                     assert attempts[name] < NODE_START_ATTEMPTS, f"node {name}: " + self.log(name)
-                    _stop_group(self.procs.pop(name))  # leftovers of the failed attempt
+                    stop_group(self.procs.pop(name))  # leftovers of the failed attempt
                     attempts[name] += 1
                     self._start(name)
             assert time.time() < deadline, f"cluster incomplete: {self.alive_nodes()}"
@@ -228,24 +204,15 @@ class Cluster:
     def kill_node(self, name: str) -> None:
         """SIGKILL a whole node at once (raylet, agents, its workers) and wait until it is gone."""
         proc = self.procs.pop(name)  # teardown must not signal this group id again
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-        deadline = time.time() + 30
-        while True:
-            try:
-                os.killpg(proc.pid, 0)
-            except ProcessLookupError:
-                return
-            assert time.time() < deadline, f"node {name} survived SIGKILL"
-            time.sleep(0.2)
+        stop_group(proc, signal.SIGKILL)
 
     def stop(self) -> None:
         if self.probe is not None:
             self.probe.stdin.close()
-            _stop_group(self.probe)
+            stop_group(self.probe)
         for name in [*WORKER_NODES, "head"]:  # workers first: the head's GCS sees them leave
             if name in self.procs:
-                _stop_group(self.procs.pop(name))
+                stop_group(self.procs.pop(name))
         for path in self.cleanup_dirs:
             shutil.rmtree(path, ignore_errors=True)
 
@@ -316,7 +283,7 @@ def test_strict_spread_run_survives_a_killed_node_on_the_spare_node(cluster):
         driver.wait(timeout=300)
     finally:
         if driver.poll() is None:
-            _stop_group(driver, signal.SIGINT)
+            stop_group(driver, signal.SIGINT)
         out.close(), err.close()
     wall = time.perf_counter() - start
     assert driver.returncode == 0, driver_log()

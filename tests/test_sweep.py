@@ -169,6 +169,7 @@ def cluster():
     # two mock GPUs: the specs' GPU requests schedule exactly as on a 2-GPU node
     yield start_local_ray(2, resources={"MOCK_GPU": 2}, object_store_mb=256, log_to_driver=False)
     ray.shutdown()
+    os.environ.pop("RAY_API_SERVER_ADDRESS", None)
 
 
 @pytest.fixture(scope="module")
@@ -295,7 +296,7 @@ def test_hpo_sweep_samples_the_space_with_optuna_and_asha(cluster, tmp_path):
     spec = spec.model_copy(update={"search": spec.search.model_copy(update={"grace_period": 1})})
     plan = SweepPlan(spec=spec, source=str(SPACES / "hpo.yaml"), preset="cpu-smoke", samples=4,
                      overrides=[s for s in SHRINK if "val_every" not in s and "max_steps" not in s]
-                     + ["train.max_steps=2", "train.val_every=1", "model.channels_per_head=8"])
+                     + ["train.max_steps=2", "train.val_every=1"])
     settings = SweepSettings(storage=str(tmp_path / "sweeps"), tracking_uri=uri, workers=1,
                              cpus_per_worker=1, gpus_per_worker=0, max_concurrent=1,
                              max_failures=0, system_metrics=False)

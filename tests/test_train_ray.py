@@ -14,7 +14,7 @@ import ray
 from mlflow import MlflowClient
 
 from occprophet.config import load_config
-from occprophet.train.service import RunSpec, run_training
+from occprophet.train.service import RunSpec, run_training, start_local_ray
 
 pytestmark = pytest.mark.slow
 
@@ -26,10 +26,9 @@ SCORE = "val/iou_f_pooled/gmo"
 @pytest.fixture(scope="module")
 def cluster():
     os.environ.setdefault("RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS", "0")
-    ray.init(address="local", num_cpus=2, object_store_memory=256 * 2**20, include_dashboard=True,
-             log_to_driver=False, dashboard_host="127.0.0.1")
-    yield ray.get_runtime_context().gcs_address
+    yield start_local_ray(2, object_store_mb=256, log_to_driver=False)
     ray.shutdown()
+    os.environ.pop("RAY_API_SERVER_ADDRESS", None)
 
 
 @pytest.fixture(scope="module")
