@@ -298,7 +298,7 @@ def test_hpo_sweep_samples_the_space_with_optuna_and_asha(cluster, tmp_path):
                      overrides=[s for s in SHRINK if "val_every" not in s and "max_steps" not in s]
                      + ["train.max_steps=2", "train.val_every=1"])
     settings = SweepSettings(storage=str(tmp_path / "sweeps"), tracking_uri=uri, workers=1,
-                             cpus_per_worker=1, gpus_per_worker=0, max_concurrent=1,
+                             cpus_per_worker=1, gpus_per_worker=0, max_concurrent=2,
                              max_failures=0, system_metrics=False)
     summary = run_sweep(plan, settings)
     assert summary["status"] == "FINISHED" and summary["errors"] == [] and summary["trials"] == 4
