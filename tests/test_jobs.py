@@ -1,5 +1,5 @@
 """The cluster path end to end: `ray start --head` on loopback (token auth), `ray job submit`
-of jobs/train.py, and cleanup of exactly the processes this test started."""
+of jobs/train.py and jobs/sweep.py, and cleanup of exactly the processes this module started."""
 
 import os
 import secrets
@@ -24,10 +24,12 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture()
-def head(tmp_path):
+@pytest.fixture(scope="module")
+def head(tmp_path_factory):
+    tmp_path = tmp_path_factory.mktemp("head")
     env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(16),
-           "RAY_USAGE_STATS_ENABLED": "0"}
+           "RAY_USAGE_STATS_ENABLED": "0",
+           "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "0"}  # SIGTERM at teardown: stop, not drain 30 s
     port, dashboard = _free_port(), _free_port()
     log = open(tmp_path / "head.log", "w")
     proc = subprocess.Popen(
@@ -71,3 +73,25 @@ def test_ray_job_submit_trains_on_the_cluster(head, tmp_path):
     refused = subprocess.run([RAY, "job", "list", "--address", address], env=anonymous,
                              capture_output=True, text=True, timeout=120)
     assert refused.returncode != 0
+
+
+def test_ray_job_submit_runs_a_sweep(head, tmp_path):
+    """jobs/sweep.py as a Ray job: the driver joins through RAY_ADDRESS and runs Tune there."""
+    address, env = head
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    submit = [RAY, "job", "submit", "--address", address, "--working-dir", str(REPO), "--",
+              sys.executable, "jobs/sweep.py", "tune_spaces/components.yaml", "--preset",
+              "cpu-smoke", "--only", "full", "no-all", "--max-steps", "2",
+              "--set", "train.val_every=2", "--set", "data.train_sequences=4",
+              "--set", "data.val_sequences=1", "--set", "train.figures=false", "--workers", "1",
+              "--cpus-per-worker", "1", "--gpus-per-worker", "0",
+              "--storage", str(tmp_path / "sweeps"), "--mlflow-uri", uri]
+    done = subprocess.run(submit, env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
+    assert "| OccProphet | 1/1 |" in done.stdout and "| w/o All | 1/1 |" in done.stdout
+    client = MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name("occprophet").experiment_id])
+    parents = [r for r in runs if r.data.tags.get("occprophet.role") == "sweep"]
+    children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parents[0].info.run_id]
+    assert len(parents) == 1 and parents[0].info.status == "FINISHED" and len(children) == 2
+    assert parents[0].data.tags["occprophet.storage"].startswith(str(tmp_path / "sweeps"))
