@@ -251,17 +251,16 @@ def _sweep_plan_rows(plan) -> list[dict]:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
+    from mlflow import MlflowClient
+
     from .sweep import build_table, publish_table, to_markdown
-    from .tracking import RunTracker, resolve_tracking_uri
+    from .tracking import resolve_tracking_uri
 
     uri = resolve_tracking_uri(args.mlflow_uri)
     table = build_table(uri, args.sweep_run)
-    tracker = None
-    if args.log_mlflow:
-        tracker = RunTracker(uri, system_metrics=False)
-        tracker.run_id = args.sweep_run
     out = args.out or f"sweep-report-{table['sweep']}"
-    files = publish_table(table, out, tracker)
+    client = MlflowClient(uri) if args.log_mlflow else None
+    files = publish_table(table, out, client, args.sweep_run)
     print(to_markdown(table))
     print(f"written: {', '.join(files.values())}")
     return 0

@@ -222,8 +222,10 @@ def figure(table: dict[str, Any]):
     return fig
 
 
-def publish_table(table: dict[str, Any], directory: str | Path, tracker=None) -> dict[str, str]:
-    """Write ``table.md|csv|png`` to ``directory`` (and to the parent run's ``table/``)."""
+def publish_table(table: dict[str, Any], directory: str | Path, client=None,
+                  run_id: str | None = None) -> dict[str, str]:
+    """Write ``table.md|csv|png`` to ``directory`` (and, given an MlflowClient and the parent
+    run id, to that run's ``table/``)."""
     import matplotlib.pyplot as plt
 
     directory = Path(directory)
@@ -235,7 +237,7 @@ def publish_table(table: dict[str, Any], directory: str | Path, tracker=None) ->
     fig = figure(table)
     fig.savefig(paths["plot"], dpi=120)
     plt.close(fig)
-    if tracker is not None:
+    if client is not None and run_id is not None:
         for path in paths.values():
-            tracker.client.log_artifact(tracker.run_id, str(path), "table")
+            client.log_artifact(run_id, str(path), "table")
     return {k: str(v) for k, v in paths.items()}

@@ -24,8 +24,9 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from ..tracking import RunTracker, check_tracking, find_runs, resolve_tracking_uri
-from ..train.service import MOCK_GPU, RAY_ENV_DEFAULTS, RunSpec, build_trainer, init_ray
+from ..tracking import PARENT_TAG, RunTracker, check_tracking, find_runs, resolve_tracking_uri
+from ..train.service import (MOCK_GPU, RunSpec, build_trainer, format_resources, init_ray,
+                             worker_resources)
 from .spec import SweepPlan, SweepSpecError
 
 ROLE_TAG = "occprophet.role"  # "sweep" on the parent run
@@ -162,9 +163,8 @@ def _trial_dir_name(trial) -> str:
 
 def trial_resources(run: RunSpec, driver_cpus: float) -> dict[str, float]:
     """Ray resources one trial holds at once: its workers plus its Tune function."""
-    need = {"CPU": run.workers * run.cpus_per_worker + driver_cpus}
-    if run.gpus_per_worker:
-        need[MOCK_GPU if run.mock_gpu else "GPU"] = run.workers * run.gpus_per_worker
+    need = {k: run.workers * v for k, v in worker_resources(run).items()}
+    need["CPU"] += driver_cpus
     return need
 
 
@@ -226,8 +226,8 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
     fits = fitting_trials(need, ray.cluster_resources())
     if fits < 1:
         have = ray.cluster_resources()
-        text = (f"one trial needs {_resources_text(need)} (its workers plus the trial driver) but "
-                f"the Ray cluster has {_resources_text({k: have.get(k, 0) for k in need})}")
+        text = (f"one trial needs {format_resources(need)} (its workers plus the trial driver) but "
+                f"the Ray cluster has {format_resources({k: have.get(k, 0) for k in need})}")
         hint = ("; lower --workers / --cpus-per-worker, pass --gpus-per-worker 0 to train on CPU, "
                 "or --mock-gpu to schedule GPU requests as the MOCK_GPU resource")
         if local:
@@ -248,7 +248,7 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
     first = plan.trial_config(plan.trial_variants[0].name if spec.is_grid else None,
                               plan.trial_seeds[0])
     _say(f"{'resuming' if settings.resume else 'starting'} {name}: {combos} trial(s), "
-         f"{max_concurrent} at a time, each {run.workers} worker(s) x {worker_text(run)}; "
+         f"{max_concurrent} at a time, each {run.workers} worker(s) x {format_resources(worker_resources(run))}; "
          f"MLflow parent run {tracker.run_id} at {uri}")
     start = time.perf_counter()
     status = "FAILED"
@@ -273,7 +273,7 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
         _close_stopped_children(uri, settings.experiment, tracker.run_id)
         wall = time.perf_counter() - start
         table = build_table(uri, tracker.run_id)
-        written = publish_table(table, experiment_dir, tracker)
+        written = publish_table(table, experiment_dir, tracker.client, tracker.run_id)
         tracker.log_metrics({"sweep/wall_s": wall}, step=0)
         tracker.end(status)
     errors = [f"{r.path}: {type(r.error).__name__}: {str(r.error).splitlines()[0] if str(r.error) else ''}"
@@ -284,15 +284,6 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
     return {"name": name, "status": status, "storage": experiment_dir, "wall_s": round(wall, 1),
             "trials": len(results), "errors": errors, "tracking_uri": uri,
             "parent_run_id": tracker.run_id, "table": table, "files": written}
-
-
-def _resources_text(resources: dict[str, float]) -> str:
-    return ", ".join(f"{v:g} {k}" for k, v in resources.items())
-
-
-def worker_text(run: RunSpec) -> str:
-    gpu = f" + {run.gpus_per_worker} {'MOCK_GPU' if run.mock_gpu else 'GPU'}" if run.gpus_per_worker else ""
-    return f"{run.cpus_per_worker} CPU{gpu}"
 
 
 def _trial_states(experiment_dir: str) -> dict[str, str]:
@@ -313,16 +304,13 @@ def _close_stopped_children(uri: str, experiment: str, parent_run_id: str) -> No
 
     (Their rank 0 was killed with the trial, so nobody else ends those runs.)
     """
-    from ..tracking import PARENT_TAG
+    from mlflow import MlflowClient
 
+    client = MlflowClient(uri)
     for run in find_runs(uri, experiment, f"tags.`{PARENT_TAG}` = '{parent_run_id}' "
                                          "and attributes.status = 'RUNNING'"):
-        from mlflow import MlflowClient
-
-        client = MlflowClient(uri)
         client.set_tag(run.info.run_id, STOPPED_TAG, "true")
         client.set_terminated(run.info.run_id, status="KILLED")
 
 
-__all__ = ["SweepSettings", "run_sweep", "run_trial", "trial_resources", "fitting_trials",
-           "RAY_ENV_DEFAULTS"]
+__all__ = ["SweepSettings", "run_sweep", "run_trial", "trial_resources", "fitting_trials"]

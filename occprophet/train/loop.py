@@ -20,6 +20,7 @@ from ..config import Config
 from ..profiling import peak_memory_mb
 from ..tracking import RunTracker
 from .runner import SCORE_METRIC, Stopwatch, TrainRunner
+from .service import format_resources
 
 
 def train_loop_per_worker(config: dict[str, Any]) -> None:
@@ -69,7 +70,7 @@ class WorkerLoop:
         assigned = ray.get_runtime_context().get_assigned_resources()  # what Ray scheduled us on
         tags = {"occprophet.storage": self.spec.get("storage", ""),
                 "occprophet.workers": str(self.world_size),
-                "occprophet.worker_resources": ", ".join(f"{v:g} {k}" for k, v in sorted(assigned.items())),
+                "occprophet.worker_resources": format_resources(dict(sorted(assigned.items()))),
                 **self.spec.get("tags", {})}
         self.tracker.start(self.spec["name"], self.cfg, tags=tags,
                            parent_run_id=self.spec.get("parent_run_id"))

@@ -123,6 +123,11 @@ def worker_resources(spec: RunSpec) -> dict[str, float]:
     return resources
 
 
+def format_resources(resources: dict[str, float]) -> str:
+    """``{"CPU": 1.0, "MOCK_GPU": 1.0}`` -> ``"1 CPU, 1 MOCK_GPU"`` (tags and messages)."""
+    return ", ".join(f"{v:g} {k}" for k, v in resources.items())
+
+
 def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None):
     """The ``TorchTrainer`` for a run; sweeps build one per trial with Tune's report callback."""
     from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
