@@ -481,3 +481,134 @@ def test_merged_info_pickles_and_dataset_check(export_root):
     assert len(both) == 6 and both.scene_count == 6
     with pytest.raises(ValueError, match="data.dataset='synthetic'"):
         Cam4DOccDataset(_cfg(), "train", root=export_root)
+
+
+# ------------------------------------------------------------------------------ (7) depth targets
+
+def _write_lidar(path, xyz):
+    """A nuScenes-style ``.pcd.bin``: float32 rows (x, y, z, intensity, ring)."""
+    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+    rows = np.concatenate([xyz, np.full((len(xyz), 1), 7.0), np.arange(len(xyz))[:, None] % 32], 1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rows.astype("<f4").tofile(path)
+
+
+def _front(ds, window=0, frame=0):
+    """CAM_FRONT's (index, K, cam -> LiDAR) of one observed frame, straight from the info pickle."""
+    info = ds.window_infos(window)[frame]
+    cam = info["cams"]["CAM_FRONT"]
+    to_lidar = np.eye(4)
+    to_lidar[:3, :3] = np.asarray(cam["sensor2lidar_rotation"], np.float64)
+    to_lidar[:3, 3] = np.asarray(cam["sensor2lidar_translation"], np.float64)
+    return ds.cfg.cameras.names.index("CAM_FRONT"), np.asarray(cam["cam_intrinsic"], np.float64), to_lidar
+
+
+def _ray_point(k, to_lidar, u, v, z, aug=np.eye(3)):
+    """The LiDAR-frame point at camera depth z whose *network* pixel coordinates are (u, v)."""
+    orig = np.linalg.inv(aug) @ np.array([u, v, 1.0])  # network pixel -> original pixel
+    cam = np.array([(orig[0] - k[0, 2]) * z / k[0, 0], (orig[1] - k[1, 2]) * z / k[1, 1], z, 1.0])
+    return (to_lidar @ cam)[:3]
+
+
+def test_depth_targets_from_lidar(scratch, monkeypatch):
+    from occprophet.data import cam4docc
+
+    cfg = _reader_cfg(scratch)
+    h, w = cfg.cameras.image_size  # 32 x 64; exported images are network-sized, test aug = identity
+    ds = Cam4DOccDataset(cfg, "train", augment=False)
+    assert "depth" not in ds[0]  # auto mode: no LiDAR files in the export
+    per_frame = {}
+    for f, info in enumerate(ds.window_infos(0)[:ds.past]):
+        ci, k, to_lidar = _front(ds, 0, f)
+        assert k[0, 1] == 0 and k[2].tolist() == [0, 0, 1]
+        pts = [
+            _ray_point(k, to_lidar, 20.5, 10.5, 7.5 + f),  # far point of pixel (10, 20) ...
+            _ray_point(k, to_lidar, 20.9, 10.1, 4.25),  # ... loses to a nearer one in the same pixel
+            _ray_point(k, to_lidar, 40.2, 25.7, 3.0),  # nearer first in the file: order must not matter
+            _ray_point(k, to_lidar, 40.6, 25.3, 9.0),
+            -_ray_point(k, to_lidar, 5.5, 5.5, 6.0) + 2 * to_lidar[:3, 3],  # behind the camera (z = -6)
+            _ray_point(k, to_lidar, 50.5, 3.5, 0.05),  # in front, but nearer than min_depth 0.1 m
+            _ray_point(k, to_lidar, w + 3.0, 16.0, 5.0),  # right of the image
+            _ray_point(k, to_lidar, 30.0, -0.5, 5.0),  # above the image
+            _ray_point(k, to_lidar, 63.99, 31.99, 2.0),  # the last pixel still counts
+        ]
+        _write_lidar(ds.lidar_path(info), pts)
+        per_frame[f] = (ci, 7.5 + f)
+    path0 = ds.lidar_path(ds.window_infos(0)[0])
+    assert path0 == scratch / "samples" / "LIDAR_TOP" / f"{ds.window_infos(0)[0]['lidar_token']}.pcd.bin"
+
+    reads = []
+    real = cam4docc.read_lidar_points
+    monkeypatch.setattr(cam4docc, "read_lidar_points", lambda *a: reads.append(a[0]) or real(*a))
+    sample = Cam4DOccDataset(cfg, "train", augment=False)[0]
+    assert len(reads) == ds.past  # one read per observed frame, shared by the 6 cameras
+    depth = sample["depth"]
+    assert depth.dtype == torch.float32 and depth.shape == (ds.past, 6, h, w)
+    for f, (ci, _) in per_frame.items():
+        d = depth[f, ci].numpy()
+        want = np.zeros((h, w), np.float32)
+        want[10, 20], want[25, 40], want[31, 63] = 4.25, 3.0, 2.0
+        np.testing.assert_allclose(d, want, atol=1e-4)  # behind / too near / outside: all 0
+    # the far point of frame 0 wins when it is alone in its pixel (and frames are independent)
+    info = ds.window_infos(0)[1]
+    ci, k, to_lidar = _front(ds, 0, 1)
+    _write_lidar(ds.lidar_path(info), [_ray_point(k, to_lidar, 20.5, 10.5, 8.5)])
+    depth = Cam4DOccDataset(cfg, "train", augment=False, depth=True)[0]["depth"]
+    assert abs(float(depth[1, ci, 10, 20]) - 8.5) < 1e-4 and int((depth[1] > 0).sum()) == 1
+    assert float(depth[0, ci, 10, 20]) == pytest.approx(4.25, abs=1e-4)
+    # windows without LiDAR files have no depth; a batch of depth samples stacks to (B, T, N, H, W)
+    assert "depth" not in Cam4DOccDataset(cfg, "train", augment=False)[1]
+    assert collate([sample, sample])["depth"].shape == (2, ds.past, 6, h, w)
+    # off: never read
+    reads.clear()
+    off = Cam4DOccDataset(_reader_cfg(scratch, **{"data.depth_targets": "off"}), "train", augment=False)[0]
+    assert "depth" not in off and reads == []
+    assert "depth" not in Cam4DOccDataset(cfg, "train", augment=False, depth=False)[0]
+
+
+def test_depth_targets_follow_img_aug(scratch):
+    """Train augmentation resizes and crops: the targets are at the *network* pixel (img_aug)."""
+    cfg = _reader_cfg(scratch)
+    ds = Cam4DOccDataset(cfg, "train", augment=True, depth=False)
+    aug = ds[0]["img_aug"][0, 0].numpy().astype(np.float64)
+    assert not np.allclose(aug, np.eye(3))
+    for f, info in enumerate(ds.window_infos(0)[:ds.past]):
+        ci, k, to_lidar = _front(ds, 0, f)
+        _write_lidar(ds.lidar_path(info), [_ray_point(k, to_lidar, 12.5, 20.5, 6.0, aug)])
+    sample = Cam4DOccDataset(cfg, "train", augment=True)[0]
+    torch.testing.assert_close(sample["img_aug"][0, 0], torch.from_numpy(aug).float())
+    d = sample["depth"][:, ci].numpy()
+    assert np.allclose(d[:, 20, 12], 6.0, atol=1e-4) and int((d > 0).sum()) == ds.past
+
+
+def test_depth_targets_missing_and_truncated_lidar(scratch):
+    cfg = _reader_cfg(scratch, **{"data.depth_targets": "on"})
+    ds = Cam4DOccDataset(cfg, "train", augment=False)
+    infos = ds.window_infos(0)[:ds.past]
+    for info in infos[:-1]:
+        _write_lidar(ds.lidar_path(info), [[10.0, 0.0, 0.0]])
+    absent = ds.lidar_path(infos[-1])
+    # auto: one observed frame lacks its sweep -> no depth for the window, no error
+    assert "depth" not in Cam4DOccDataset(_reader_cfg(scratch), "train", augment=False)[0]
+    with pytest.raises(FileNotFoundError, match=absent.name) as err:
+        ds[0]
+    assert err.value.filename == str(absent)
+    with pytest.raises(FileNotFoundError, match=absent.name):
+        Cam4DOccDataset(_reader_cfg(scratch), "train", augment=False, depth=True)[0]
+    skip = Cam4DOccDataset(cfg, "train", augment=False, on_error="skip")
+    assert len(skip) == 0 and str(absent) in next(iter(skip.skipped["missing_files"].values()))
+    # truncated: 2 points and 7 bytes of a third
+    _write_lidar(absent, [[10.0, 0.0, 0.0], [12.0, 1.0, 0.0], [9.0, 0.0, 0.0]])
+    absent.write_bytes(absent.read_bytes()[:2 * 20 + 7])
+    with pytest.raises(Cam4DOccDataError, match=rf"{absent.name}.*47 bytes.*5 float32") as err:
+        ds[0]
+    assert err.value.path == str(absent)
+    # the column count is a parameter: x, y, z-only files read with lidar_columns=3
+    for f, info in enumerate(infos):
+        ci, k, to_lidar = _front(ds, 0, f)
+        _ray_point(k, to_lidar, 3.5, 30.5, 11.0).astype("<f4").tofile(ds.lidar_path(info))
+    d = Cam4DOccDataset(cfg, "train", augment=False, lidar_columns=3)[0]["depth"][:, ci].numpy()
+    assert np.allclose(d[:, 30, 3], 11.0, atol=1e-4) and int((d > 0).sum()) == ds.past
+    first = ds.lidar_path(infos[0])
+    with pytest.raises(Cam4DOccDataError, match=rf"{first.name}.*12 bytes"):
+        ds[0]  # 12 bytes are not whole 5-column points

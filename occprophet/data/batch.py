@@ -17,7 +17,12 @@ ego_motion      (B, S, 4, 4)                float32  ego frame k -> frame k+1 (i
 occupancy       (B, S, X, Y, Z)             uint8    0 free, 1 GMO, 2 GSO, 255 ignore
 flow            (B, S, 3, X', Y', Z')       float32  backward-centripetal flow, feature voxels
 flow_valid      (B, S, X', Y', Z')          bool     where ``flow`` is defined (GMO voxels)
+depth           (B, T, N, H, W)             float32  *optional*: camera-z metres of the nearest LiDAR
+                                                     point (synthetic: rendered depth) at each
+                                                     network pixel (after ``img_aug``), 0 = none
 ==============  ==========================  =======  =============================================
+
+Optional keys (``depth``) are not in ``TENSOR_KEYS``: a consumer checks ``"depth" in batch``.
 
 Metadata (lists of length B): ``sequence_id`` (str), ``present_token`` (str), ``dataset`` (str).
 """

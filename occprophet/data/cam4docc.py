@@ -4,6 +4,7 @@ On-disk layout (reference ``cam4docc_benchmark.md`` §1; ``root`` = ``cfg.data.r
 
     <root>/nuscenes_occ_infos_{train,val}.pkl        OpenOccupancy infos (lyft: lyft_occ_infos_*.pkl)
     <root>/samples/CAM_*/<file>.jpg                  camera key frames (lyft: <root>/images/<file>.jpeg)
+    <root>/samples/LIDAR_TOP/<file>.pcd.bin          LiDAR key frames, optional (lyft: <root>/lidar/<file>.bin)
     <label_root>/GMO/{segmentation,instance,flow}/<scene_token>_<lidar_token>.npz     (lyft: GMO_lyft)
     <label_root>/GMO_compact/<scene_token>_<lidar_token>.npz                    our compact format
     <occ_root>/scene_<scene_token>/occupancy/<lidar_token>.npy                  nuScenes-Occupancy
@@ -36,6 +37,12 @@ One sample (the contract of ``data/batch.py``, without the batch dimension):
   voxels overwritten to GMO (OccProphet's detector).  Segmentation semantic ids 1..254 are GMO
   (the MMO ids 1..8 collapse to 1), 255 is kept as ignore.
 - ``flow`` float32 (S, 3, X', Y', Z') from the Cam4DOcc flow file, 0 where ``flow_valid`` is False.
+- ``depth`` (optional, ``depth=`` / ``cfg.data.depth_targets``) float32 (T, N, H, W): sparse depth
+  targets for a depth-supervision loss -- the camera-z distance (m) of the nearest LiDAR point of
+  that key frame's sweep (``info["lidar_path"]``, float32 rows of :data:`LIDAR_COLUMNS`) at each
+  network pixel (``img_aug @ K @ inv(cam_to_ego)``, pixel (i, j) covers [j, j+1) x [i, i+1)), 0 where
+  no point lands; points nearer than ``min_depth`` are dropped.  "auto" produces it for windows
+  whose observed frames all have their LiDAR file, "on" requires the files, "off" never reads them.
 
 Fine-grained labels (OccProphet ``P:`` mappings, reference §2.4): raw class 0 (noise) -> 255,
 voxel centres are moved from their key frame's LiDAR frame into the present one, floored to voxel
@@ -102,6 +109,7 @@ class Layout:
     image_components: int  # how many trailing components of data_path are kept
     image_ext: str
     fine_labels: bool  # nuScenes-Occupancy exists for this dataset
+    lidar_components: int  # trailing components of lidar_path kept (samples/LIDAR_TOP/<f>, lidar/<f>)
 
     @property
     def compact_dir(self) -> str:
@@ -109,9 +117,16 @@ class Layout:
 
 
 LAYOUTS: dict[str, Layout] = {
-    "nuscenes": Layout("nuscenes_occ_infos_{split}.pkl", "GMO", "samples", 3, ".jpg", True),
-    "lyft": Layout("lyft_occ_infos_{split}.pkl", "GMO_lyft", "images", 2, ".jpeg", False),
+    "nuscenes": Layout("nuscenes_occ_infos_{split}.pkl", "GMO", "samples", 3, ".jpg", True, 3),
+    "lyft": Layout("lyft_occ_infos_{split}.pkl", "GMO_lyft", "images", 2, ".jpeg", False, 2),
 }
+
+#: float32 values per point of a LiDAR sweep file: x, y, z (LiDAR frame, m), intensity, ring index
+#: (nuScenes ``.pcd.bin``; Lyft's nuScenes-format ``.bin`` has the same 5 columns)
+LIDAR_COLUMNS = 5
+#: depth targets: LiDAR points nearer than this along the camera's optical axis (m) are dropped
+MIN_DEPTH = 0.1
+DEPTH_MODES = {"auto": None, "on": True, "off": False}  # cfg.data.depth_targets -> ``depth=``
 
 
 def layout_of(dataset: str) -> Layout:
@@ -470,6 +485,64 @@ def read_compact_labels(path: Path, frames: int, label_shape, feature_shape,
     return WindowLabels(seg, flow)
 
 
+# ------------------------------------------------------------------------------ depth targets
+
+def read_lidar_points(path: str | os.PathLike, columns: int = LIDAR_COLUMNS) -> np.ndarray:
+    """(P, columns) float32 rows of one LiDAR sweep file (little-endian float32, row-major)."""
+    path = Path(path)
+    if not path.is_file():
+        raise missing(path, "LiDAR sweep file")
+    size = path.stat().st_size
+    if size % (4 * columns):
+        raise Cam4DOccDataError(path, f"LiDAR file of {size} bytes is not a whole number of points of "
+                                      f"{columns} float32 ({4 * columns} bytes): truncated, or not "
+                                      f"{columns} columns")
+    try:
+        raw = np.fromfile(path, dtype="<f4")
+    except (OSError, ValueError) as err:
+        raise Cam4DOccDataError(path, f"cannot read LiDAR file ({type(err).__name__}: {err})") from err
+    if raw.size * 4 != size:  # changed while we read it
+        raise Cam4DOccDataError(path, f"read {raw.size * 4} of {size} bytes of the LiDAR file")
+    return raw.reshape(-1, columns)
+
+
+def project_depth(points: np.ndarray, cam_to_lidar: np.ndarray, intrinsic: np.ndarray,
+                  img_aug: np.ndarray, image_hw: tuple[int, int],
+                  min_depth: float = MIN_DEPTH) -> np.ndarray:
+    """Sparse depth image of LiDAR-frame points seen by one camera: (H, W) float32, 0 = no point.
+
+    ``points`` (P, >=3) x, y, z in the LiDAR frame; ``cam_to_lidar`` 4x4 (``sensor_to_lidar``);
+    ``intrinsic`` the original image's K; ``img_aug`` 3x3 original pixel -> network pixel;
+    ``image_hw`` the network image size.  A point at camera coordinates (x, y, z), z > ``min_depth``,
+    lands in network pixel ``(floor(v), floor(u))`` with ``(u, v, 1) ~ img_aug @ K @ (x, y, z)``
+    (the continuous-pixel convention of ``transforms.py``); each pixel keeps its smallest z.
+    """
+    h, w = (int(v) for v in image_hw)
+    out = np.zeros((h, w), np.float32)
+    xyz = np.asarray(points)[:, :3].astype(np.float64)
+    if not len(xyz):
+        return out
+    lidar_to_cam = np.linalg.inv(np.asarray(cam_to_lidar, np.float64))
+    cam = xyz @ lidar_to_cam[:3, :3].T + lidar_to_cam[:3, 3]
+    z = cam[:, 2]
+    front = z > min_depth  # also drops NaN rows
+    cam, z = cam[front], z[front]
+    uvw = cam @ (np.asarray(img_aug, np.float64) @ np.asarray(intrinsic, np.float64)).T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)  # False for NaN / inf
+    u, v, z = u[inside], v[inside], z[inside]
+    if not len(z):
+        return out
+    pixel = np.floor(v).astype(np.int64) * w + np.floor(u).astype(np.int64)
+    order = np.lexsort((z, pixel))  # by pixel, nearest first
+    pixel, z = pixel[order], z[order]
+    first = np.ones(len(pixel), bool)
+    first[1:] = pixel[1:] != pixel[:-1]
+    out.reshape(-1)[pixel[first]] = z[first]
+    return out
+
+
 # --------------------------------------------------------------------------- fine-grained labels
 
 #: nuScenes-Occupancy class ids (0 noise ... 16 vegetation)
@@ -552,13 +625,21 @@ class Cam4DOccDataset(Dataset):
         motion_beyond_window: ``ego_motion[S-1]`` = motion to the next key frame of the scene
             (upstream) instead of the identity (the contract).
         dataset: ``"nuscenes"`` or ``"lyft"``; default ``cfg.data.dataset``.
+        depth: the optional ``depth`` targets (module docstring): ``None`` (default) follows
+            ``cfg.data.depth_targets`` -- "auto": for each window whose observed frames all have
+            their LiDAR file, "on" (= ``True``): always, a missing file is an error (or, with
+            ``on_error="skip"``, a skipped window), "off" (= ``False``): never.
+        lidar_columns: float32 values per LiDAR point in the sweep files (x, y, z first).
+        min_depth: depth targets keep LiDAR points with camera z above this (m).
     """
 
     def __init__(self, cfg: Config, split: str = "train", root: str | os.PathLike | None = None, *,
                  label_root: str | os.PathLike | None = None, occ_root: str | os.PathLike | None = None,
                  info_path: str | os.PathLike | list | None = None, label_format: str = "auto",
                  augment: bool | None = None, on_error: str = "raise", limit: int | None = None,
-                 motion_beyond_window: bool = False, dataset: str | None = None):
+                 motion_beyond_window: bool = False, dataset: str | None = None,
+                 depth: bool | None = None, lidar_columns: int = LIDAR_COLUMNS,
+                 min_depth: float = MIN_DEPTH):
         if label_format not in ("auto", "ragged", "compact"):
             raise ValueError(f"label_format must be 'auto', 'ragged' or 'compact', got {label_format!r}")
         if on_error not in ("raise", "skip"):
@@ -584,6 +665,10 @@ class Cam4DOccDataset(Dataset):
         self.label_format, self.on_error = label_format, on_error
         self.augment = (split == "train") if augment is None else bool(augment)
         self.motion_beyond_window = motion_beyond_window
+        self.depth = DEPTH_MODES[cfg.data.depth_targets] if depth is None else bool(depth)
+        if int(lidar_columns) < 3:
+            raise ValueError(f"lidar_columns must be >= 3 (x, y, z first), got {lidar_columns}")
+        self.lidar_columns, self.min_depth = int(lidar_columns), float(min_depth)
         self.task = cfg.data.task
         self.fine = self.task != "inflated-gmo"
         if self.fine and not self.layout.fine_labels:
@@ -643,6 +728,20 @@ class Cam4DOccDataset(Dataset):
         parts = Path(str(cam["data_path"]).replace("\\", "/")).parts
         return self.root.joinpath(*parts[-self.layout.image_components:])
 
+    def lidar_path(self, info: dict) -> Path:
+        """``<root>/<last components of lidar_path>`` (``samples/LIDAR_TOP/<file>``, lyft ``lidar/<file>``)."""
+        if "lidar_path" not in info:
+            raise Cam4DOccDataError(self.info_path, f"info {info.get('token')!r} has no 'lidar_path' "
+                                                    f"(needed for depth targets; pass depth=False)")
+        parts = Path(str(info["lidar_path"]).replace("\\", "/")).parts
+        return self.root.joinpath(*parts[-self.layout.lidar_components:])
+
+    def _wants_depth(self, observed: list[dict]) -> bool:
+        """Whether a window with these observed infos gets ``depth`` (auto: all LiDAR files exist)."""
+        if self.depth is not None:
+            return self.depth
+        return all("lidar_path" in info and self.lidar_path(info).is_file() for info in observed)
+
     def label_paths(self, present: dict) -> dict[str, Path]:
         key = label_key(present) + ".npz"
         base = self.label_root / self.layout.label_dir
@@ -671,9 +770,14 @@ class Cam4DOccDataset(Dataset):
         needed = [self.image_path(info["cams"][c]) for info in infos[:self.past]
                   for c in self.cfg.cameras.names if c in info["cams"]]
         needed += self._label_files(infos[self.past - 1])
+        if self.depth:
+            needed += [self.lidar_path(info) for info in infos[:self.past] if "lidar_path" in info]
         if self.fine:
             needed += [self.fine_path(info) for info in infos]
         absent = [str(p) for p in needed if not p.is_file()]
+        if self.depth:
+            absent += [f"info {info['token']!r} has no lidar_path" for info in infos[:self.past]
+                       if "lidar_path" not in info]
         lacking_cams = [c for c in self.cfg.cameras.names for info in infos[:self.past] if c not in info["cams"]]
         if absent or lacking_cams:
             key = label_key(infos[self.past - 1])
@@ -706,9 +810,11 @@ class Cam4DOccDataset(Dataset):
         """Window ``index`` as a contract sample (raises on any data problem)."""
         infos = self.window_infos(index)
         present = infos[self.past - 1]
-        images, intrinsics, cam_to_ego, img_aug = self._images(infos[:self.past], index)
+        observed = infos[:self.past]
+        images, intrinsics, cam_to_ego, img_aug, depth = self._images(observed, index,
+                                                                      self._wants_depth(observed))
         occupancy, flow, flow_valid = self._labels(infos)
-        return {
+        sample = {
             "images": images, "intrinsics": intrinsics, "cam_to_ego": cam_to_ego, "img_aug": img_aug,
             "ego_motion": torch.from_numpy(self._ego_motion(index)),
             "occupancy": torch.from_numpy(occupancy), "flow": torch.from_numpy(flow),
@@ -716,6 +822,9 @@ class Cam4DOccDataset(Dataset):
             "sequence_id": label_key(present), "present_token": str(present["token"]),
             "dataset": self.dataset_name,
         }
+        if depth is not None:
+            sample["depth"] = torch.from_numpy(depth)
+        return sample
 
     def _ego_motion(self, index: int) -> np.ndarray:
         window = self.windows[index]
@@ -727,7 +836,9 @@ class Cam4DOccDataset(Dataset):
                 out[k] = frame_to_frame(self.infos[i], self.infos[nxt])
         return out.astype(np.float32)
 
-    def _images(self, infos: list[dict], index: int):
+    def _images(self, infos: list[dict], index: int, with_depth: bool = False):
+        """Images, K, cam -> LiDAR, img_aug of the observed frames, and the (T, N, H, W) depth
+        targets when ``with_depth`` (else None)."""
         names = self.cfg.cameras.names
         h, w = self.cfg.cameras.image_size
         t, n = len(infos), len(names)
@@ -737,7 +848,11 @@ class Cam4DOccDataset(Dataset):
         intr = np.zeros((t, n, 3, 3), np.float32)
         ext = np.zeros((t, n, 4, 4), np.float32)
         post = np.zeros((t, n, 3, 3), np.float32)
+        depth = np.zeros((t, n, h, w), np.float32) if with_depth else None
         for ti, info in enumerate(infos):
+            # one read per frame, shared by the cameras.  The sweep is the key frame's LIDAR_TOP one;
+            # the cameras fire tens of ms apart from it (and the ego moves meanwhile); ignored, as BEVDepth does.
+            points = read_lidar_points(self.lidar_path(info), self.lidar_columns) if with_depth else None
             for ci, name in enumerate(names):
                 if name not in info["cams"]:
                     raise Cam4DOccDataError(self.info_path, f"info {info['token']!r} has no camera {name!r} "
@@ -754,7 +869,10 @@ class Cam4DOccDataset(Dataset):
                                                             f"expected (3, 3)")
                 intr[ti, ci] = k
                 ext[ti, ci] = sensor_to_lidar(cam)
-        return images, torch.from_numpy(intr), torch.from_numpy(ext), torch.from_numpy(post)
+                if points is not None:
+                    depth[ti, ci] = project_depth(points, sensor_to_lidar(cam), k, op.matrix, (h, w),
+                                                  self.min_depth)
+        return images, torch.from_numpy(intr), torch.from_numpy(ext), torch.from_numpy(post), depth
 
     def _labels(self, infos: list[dict]):
         present = infos[self.past - 1]
