@@ -84,19 +84,64 @@ def format_profile(report: dict) -> str:
     return "\n".join(lines)
 
 
+#: the wall-clock budget the demo presets' schedules are sized for (cpu-demo: 2 epochs on 2 cores)
+DEMO_NOMINAL_MINUTES = 15
+
+
+def demo_schedule(cfg, minutes: float, workers: int) -> dict[str, int]:
+    """``train.max_steps`` / ``train.val_every`` for a ``minutes`` training budget.
+
+    The resolved schedule (``schedule_steps`` at ``train_sequences // workers`` samples per rank)
+    is taken to fill ``DEMO_NOMINAL_MINUTES``: ``max_steps = round(total * minutes / nominal)``,
+    and ``val_every`` is chosen so the run validates as often as the nominal one does
+    (``ceil(total / val_every)`` times, the last at the final step).  Deterministic: nothing is
+    timed.
+    """
+    import math
+
+    from .train.runner import schedule_steps
+
+    if not minutes > 0:
+        raise ValueError(f"--minutes must be > 0, got {minutes}")
+    _, total, val_every = schedule_steps(cfg.train, cfg.data.train_sequences // max(workers, 1))
+    max_steps = max(1, round(total * minutes / DEMO_NOMINAL_MINUTES))
+    validations = max(1, math.ceil(total / val_every))
+    return {"max_steps": max_steps, "val_every": max(1, math.ceil(max_steps / validations)),
+            "validations": validations, "nominal_steps": total, "nominal_val_every": val_every}
+
+
+def _demo_checkpoint(summary: dict) -> tuple[str, str]:
+    """(directory, where it came from) of the run's best weights: the MLflow ``best_checkpoint``
+    artifact, else Ray's best checkpoint (tracking degraded)."""
+    if summary.get("mlflow_run_id"):
+        try:
+            path = _download_best_checkpoint(argparse.Namespace(
+                run_id=summary["mlflow_run_id"], mlflow_uri=summary["tracking_uri"]))
+            return path, f"MLflow run {summary['mlflow_run_id']} artifact best_checkpoint"
+        except Exception as err:  # noqa: BLE001 - fall back to Ray's copy, say so
+            _log(f"warning: best_checkpoint artifact not downloaded ({type(err).__name__}: {err})")
+    if summary.get("best_checkpoint"):
+        return summary["best_checkpoint"], "Ray best checkpoint (no MLflow artifact)"
+    raise ValueError("the run has no best checkpoint to evaluate (no validation scored)")
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     """Profile the paper configurations, train cpu-demo on Ray, compare with the baselines."""
     import os
+    import time
     from pathlib import Path
 
+    import torch
     from mlflow import MlflowClient
 
-    from .evaluate import evaluate
+    from .evaluate import baseline_lines, compare_with_baselines, format_comparison, save_summary
     from .profiling import profile
-    from .train.runner import SCORE_METRIC
+    from .train.runner import SCORE_METRIC, load_model
     from .train.service import format_summary, run_training
     from .viz import curve_figure, save_figure
 
+    if args.minutes is not None and (args.max_steps is not None or args.epochs is not None):
+        raise ValueError("--minutes sets the schedule itself; drop --max-steps / --epochs")
     _log("== complexity of the paper configurations (meta device, no memory used)")
     rows = [("paper-nuscenes", []), ("paper-r18 (linear forecaster = paper E4A row)",
                                       ["model.forecaster=linear"]), ("ocfnet-nuscenes", [])]
@@ -106,37 +151,71 @@ def cmd_demo(args: argparse.Namespace) -> int:
         p_params, p_macs = PAPER_COMPLEXITY[label]
         print(f"{label:48s} {r['params_m']:9.1f} {p_params:6.0f} {r['macs_g']:8.0f} {p_macs:6.0f}")
 
-    cfg = load_config(args.preset, _train_overrides(args))
     if args.workers is None:
         args.workers = max(1, min(2, os.cpu_count() or 1))
-    _log(f"== training {cfg.preset} on the synthetic world with {args.workers} Ray worker(s)")
+    overrides = _train_overrides(args)
+    cfg = load_config(args.preset, overrides)
+    if args.minutes is not None:
+        plan = demo_schedule(cfg, args.minutes, args.workers)
+        cfg = load_config(args.preset, overrides + [f"train.max_steps={plan['max_steps']}",
+                                                    f"train.val_every={plan['val_every']}"])
+        print(f"--minutes {args.minutes:g}: train.max_steps={plan['max_steps']} "
+              f"train.val_every={plan['val_every']} ({plan['validations']} validation(s); the "
+              f"schedule's {plan['nominal_steps']} steps, validating every "
+              f"{plan['nominal_val_every']}, are sized for {DEMO_NOMINAL_MINUTES} min)")
+    _log(f"== training {cfg.preset} on the {cfg.data.dataset} world with {args.workers} Ray worker(s)")
     summary = run_training(cfg, _run_spec(args))
     print(format_summary(summary))
     if summary.get("error"):
         return 1
 
-    _log("== baselines on the same validation sequences")
-    baselines = {}
-    for name in ("all-free", "static-world"):
-        result = evaluate(cfg, "val", baseline=name, limit=cfg.train.val_limit)
-        baselines[name] = result["metrics"]["iou_f_pooled/gmo"]
-    client = MlflowClient(summary["tracking_uri"])
-    history = [(m.step, m.value) for m in
-               client.get_metric_history(summary["mlflow_run_id"], SCORE_METRIC)]
-    out = Path(args.storage).parent / "demo"
-    curve = curve_figure({"OccProphet ~IoU_f (GMO)": sorted(history)},
-                         {f"{k} (ground-truth present)" if k == "static-world" else k: v
-                          for k, v in baselines.items()},
-                         title=f"{cfg.preset}: ~IoU_f on {cfg.train.val_limit} val sequences",
-                         ylabel="~IoU_f GMO (%)")
+    checkpoint, origin = _demo_checkpoint(summary)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    model, _, meta = load_model(checkpoint, device)
+    n = cfg.data.val_sequences
+    _log(f"== the best checkpoint (step {meta.get('step')}, {origin}) and the baselines on the "
+         f"same {n} val sequences, one pass")
+    started = time.perf_counter()
+    result = compare_with_baselines(cfg, model, limit=n, progress=_log, device=device,
+                                    prefix=cfg.train.val_limit)
+    result.update({"steps": summary.get("steps"), "checkpoint_step": meta.get("step"),
+                   "checkpoint": origin, "mlflow_run_id": summary.get("mlflow_run_id"),
+                   "minutes": args.minutes, "train_wall_s": summary.get("wall_s"),
+                   "eval_wall_s": round(time.perf_counter() - started, 1)})
+    out = Path.cwd() / "outputs" / "demo"
+    path = save_summary(result, out / "summary.json")
+    print()
+    print(format_comparison(result))
+
+    # the curve: in-training validation (first val_limit sequences) against the baselines on the
+    # same sequences when the pass took that prefix, else on all N
+    curve_block = result.get("at_prefix") or result
+    where = (f"the first {curve_block['val_sequences']} val sequences (in-training validation)"
+             if "at_prefix" in result else f"{curve_block['val_sequences']} val sequences")
+    history, client = [], None
+    if summary.get("mlflow_run_id"):
+        client = MlflowClient(summary["tracking_uri"])
+        history = sorted((m.step, m.value) for m in
+                         client.get_metric_history(summary["mlflow_run_id"], SCORE_METRIC))
+    curve = curve_figure({"OccProphet ~IoU_f (GMO)": history}, baseline_lines(curve_block),
+                         title=f"{cfg.preset}: ~IoU_f GMO on {where}", ylabel="~IoU_f GMO (%)")
     save_figure(curve, out / "curve.png")
-    client.log_figure(summary["mlflow_run_id"], curve, "demo/curve.png")
-    print(f"\n{'step':>6s} {'~IoU_f':>8s}   baselines: " +
-          "  ".join(f"{k} {v:.2f}" for k, v in baselines.items()))
-    for step, value in sorted(history):
+    if client is not None:
+        client.log_figure(summary["mlflow_run_id"], curve, "demo/curve.png")
+    print(f"\nvalidation ~IoU_f GMO on {where}; baselines there: " +
+          "  ".join(f"{k} {v:.2f}" for k, v in baseline_lines(curve_block).items()))
+    if "at_prefix" in result:  # the same weights on the same sequences: should match the curve
+        best = summary.get("metrics", {}).get("best/score")
+        rescored = result["at_prefix"]["model"]["iou_f_pooled"]
+        print("best checkpoint re-scored there: ~IoU_f "
+              + ("-" if rescored is None else f"{rescored:.2f}")
+              + f" (in training: {'-' if best is None else f'{best:.2f}'})")
+    print(f"{'step':>6s} {'~IoU_f':>8s}")
+    for step, value in history:
         print(f"{step:6d} {value:8.2f}")
-    print(f"\ncurve: {out / 'curve.png'}   dashboard: occprophet mlflow-ui "
-          f"--mlflow-uri {summary['tracking_uri']}")
+    dashboard = (f"   dashboard: occprophet mlflow-ui --mlflow-uri {summary['tracking_uri']}"
+                 if client is not None else "")
+    print(f"\nsummary: {path}\ncurve: {out / 'curve.png'}{dashboard}")
     return 0
 
 
@@ -267,10 +346,14 @@ def cmd_report(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
-    from .evaluate import evaluate
+    from .evaluate import check_source, evaluate
     from .metrics import format_table
 
     model, device = None, args.device or "cpu"
+    if args.baseline is None and not (args.checkpoint or args.run_id):
+        raise ValueError("evaluate needs --baseline NAME, --checkpoint PATH or --run-id ID")
+    # refuse a baseline that cannot take a model before loading or downloading anything
+    check_source(args.baseline, bool(args.checkpoint or args.run_id))
     if args.checkpoint or args.run_id:
         from .train.runner import load_model
 
@@ -281,8 +364,6 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
                                       **_data_only(load_config(args.preset, args.overrides))})
     else:
         cfg = load_config(args.preset, args.overrides)
-    if model is None and args.baseline is None:
-        raise ValueError("evaluate needs --baseline NAME, --checkpoint PATH or --run-id ID")
     result = evaluate(cfg, args.split, baseline=args.baseline, model=model, limit=args.limit,
                       device=device, progress=_log)
     if args.log_mlflow and args.run_id:
@@ -425,7 +506,8 @@ def build_parser() -> argparse.ArgumentParser:
     source.add_argument("--checkpoint", help="checkpoint directory (full or weights-only)")
     source.add_argument("--run-id", help="MLflow run id: evaluates its best_checkpoint artifact")
     p.add_argument("--baseline", default=None, help="all-free, static-world, oracle-static-world, "
-                   "constant-velocity (with --checkpoint, static-world copies the model's present)")
+                   "constant-velocity; static-world alone copies the ground-truth present, with "
+                   "--checkpoint / --run-id the model's own present (no other baseline takes a model)")
     p.add_argument("--split", default="val", choices=["train", "val"])
     p.add_argument("--limit", type=int, default=None, help="first N sequences only")
     p.add_argument("--device", default=None)
@@ -475,6 +557,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="quickstart main job: profile, train cpu-demo, compare baselines")
     _add_config_args(p, default="cpu-demo")
     _add_run_args(p)
+    p.add_argument("--minutes", type=float, default=None,
+                   help=f"training budget: scales the preset's steps and validation interval "
+                   f"(sized for {DEMO_NOMINAL_MINUTES} min) by MINUTES/{DEMO_NOMINAL_MINUTES}")
     p.set_defaults(fn=cmd_demo, workers=None)
     return parser
 

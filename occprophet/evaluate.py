@@ -3,12 +3,27 @@
 The protocol is Cam4DOcc's (``occprophet.metrics``): logits upsampled to the label grid,
 IoU_c on the present slot, IoU_f on the last slot, ~IoU_f pooled over all future slots, plus the
 per-horizon IoUs.
+
+:func:`score_sources` is the one data pass behind everything here: each sequence is read once and
+the model (if any) runs once per sequence, feeding one :class:`OccupancyMetric` per *source*:
+
+* ``model``: the model's own forecast;
+* ``static-world-own-present``: the model's present-slot prediction (output slot 1 = t) copied
+  into every slot (``evaluate --checkpoint C --baseline static-world``);
+* ``all-free``, ``oracle-static-world``, ``constant-velocity`` (synthetic world only): the
+  non-learned baselines of :mod:`occprophet.baselines`, which need no model.
+
+:func:`compare_with_baselines` scores a model and every baseline on the same sequences and
+returns the demo's summary (GMO IoUs in percent, NaN as None so the JSON stays valid).
 """
 
 from __future__ import annotations
 
+import json
+import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -16,7 +31,102 @@ import torch
 from .baselines import BASELINES, run_baseline, static_world
 from .config import Config
 from .data import build_dataset, collate
-from .metrics import OccupancyMetric
+from .metrics import PRESENT_SLOT, OccupancyMetric
+
+MODEL = "model"
+OWN_PRESENT = "static-world-own-present"
+MODEL_SOURCES = (MODEL, OWN_PRESENT)
+#: the baselines of the demo's comparison, in table order
+COMPARED_BASELINES = ("all-free", OWN_PRESENT, "oracle-static-world", "constant-velocity")
+#: summary key -> OccupancyMetric.compute() key (GMO, percent)
+GMO_KEYS = {"iou_c": "iou_c/gmo", "iou_f": "iou_f/gmo", "iou_f_pooled": "iou_f_pooled/gmo"}
+
+
+def _progress_line(done: int, count: int, start: float) -> str:
+    rate = done / max(time.perf_counter() - start, 1e-9)
+    return (f"{done}/{count} sequences  {rate:.2f}/s  "
+            f"ETA {(count - done) / rate:.0f} s")
+
+
+def score_sources(cfg: Config, sources: Sequence[str], split: str = "val", *, model=None,
+                  limit: int | None = None, device: str | torch.device = "cpu",
+                  progress: Callable[[str], None] | None = None, prefix: int | None = None,
+                  ) -> tuple[int, dict[str, OccupancyMetric], dict[str, OccupancyMetric] | None]:
+    """One pass over the first ``limit`` sequences of ``split``, one metric per source.
+
+    Each sequence is read once; with a model source the model runs once on it, and that one
+    forward feeds both ``model`` and ``static-world-own-present``.  Returns ``(sequences,
+    {source: metric}, {source: metric after the first prefix sequences} or None)``; ``prefix``
+    takes a snapshot on the way (the in-training validation scores the first ``val_limit``).
+    The model is put in eval mode for the pass and its previous mode restored after.
+    """
+    sources = list(dict.fromkeys(sources))
+    if not sources:
+        raise ValueError("score_sources needs at least one source")
+    for name in sources:
+        if name not in MODEL_SOURCES and (name not in BASELINES or name == "static-world"):
+            known = sorted(set(MODEL_SOURCES) | set(BASELINES) - {"static-world"})
+            raise ValueError(f"unknown source {name!r}; available: {', '.join(known)}")
+    needs_model = any(name in MODEL_SOURCES for name in sources)
+    if needs_model and model is None:
+        raise ValueError(f"sources {', '.join(n for n in sources if n in MODEL_SOURCES)} need a model")
+    dataset = build_dataset(cfg, split)
+    count = min(len(dataset), limit or len(dataset))
+    wants_tracks = "constant-velocity" in sources
+    if wants_tracks and not hasattr(dataset, "tracks"):
+        raise ValueError("the constant-velocity baseline needs the synthetic world's box tracks "
+                         f"(data.dataset={cfg.data.dataset})")
+    metrics = {name: OccupancyMetric.from_config(cfg) for name in sources}
+    early: dict[str, OccupancyMetric] | None = None
+    was_training = bool(model is not None and model.training)
+    if model is not None:
+        model.eval()
+    start = time.perf_counter()
+    try:
+        with torch.no_grad():
+            for index in range(count):
+                batch = collate([dataset[index]])
+                target = batch["occupancy"]
+                if needs_model:
+                    on_device = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in batch.items()}
+                    logits = model(on_device)["occupancy"]
+                    if MODEL in metrics:
+                        metrics[MODEL].update_logits(logits, on_device["occupancy"])
+                    if OWN_PRESENT in metrics:
+                        from .train.runner import predicted_labels
+                        present = predicted_labels(logits[0, PRESENT_SLOT:PRESENT_SLOT + 1],
+                                                   target.shape[-3:])
+                        metrics[OWN_PRESENT].update_labels(static_world(present, cfg), target)
+                    del logits
+                for name in sources:
+                    if name in MODEL_SOURCES:
+                        continue
+                    extra = {"tracks": dataset.tracks(index)} if name == "constant-velocity" else {}
+                    metrics[name].update_labels(run_baseline(name, batch, cfg, **extra), target)
+                if prefix is not None and index + 1 == prefix:
+                    early = {k: OccupancyMetric.from_state_dict(m.state_dict()) for k, m in metrics.items()}
+                if progress and ((index + 1) % 10 == 0 or index + 1 == count):
+                    progress(_progress_line(index + 1, count, start))
+    finally:
+        if was_training:
+            model.train()
+    return count, metrics, early
+
+
+def check_source(baseline: str | None, with_model: bool) -> None:
+    """ValueError unless (baseline, model) is something :func:`evaluate` scores.
+
+    A model alone, a baseline alone, or ``static-world`` with a model (its own present
+    prediction copied forward); any other baseline with a model is refused, naming it.
+    """
+    if baseline is not None and baseline not in BASELINES:
+        raise ValueError(f"unknown baseline {baseline!r}; available: {', '.join(sorted(BASELINES))}")
+    if baseline is None and not with_model:
+        raise ValueError("evaluate needs a baseline or a model")
+    if baseline is not None and with_model and baseline != "static-world":
+        raise ValueError(f"baseline {baseline!r} does not use a model; only 'static-world' takes one "
+                         "(the model's own present prediction copied forward): evaluate "
+                         f"{baseline!r} without a checkpoint or run id")
 
 
 def evaluate(cfg: Config, split: str = "val", *, baseline: str | None = None, model=None,
@@ -24,45 +134,22 @@ def evaluate(cfg: Config, split: str = "val", *, baseline: str | None = None, mo
              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """Metric JSON for ``baseline`` (a name in ``BASELINES``) or ``model`` over ``split``.
 
-    ``static-world`` copies the model's present-frame prediction forward when a model is given,
-    and the ground-truth present frame otherwise (the result says which).
+    ``static-world`` copies the model's present-frame prediction (output slot 1) forward when a
+    model is given ("static-world-on-own-present"), and the ground-truth present frame otherwise
+    (the result's ``source`` says which).  Only ``static-world`` takes a model.
     """
-    if (baseline is None) == (model is None):
-        raise ValueError("evaluate needs exactly one of a baseline or a model")
-    if baseline is not None and baseline not in BASELINES:
-        raise ValueError(f"unknown baseline {baseline!r}; available: {', '.join(sorted(BASELINES))}")
-    dataset = build_dataset(cfg, split)
-    count = min(len(dataset), limit or len(dataset))
-    metric = OccupancyMetric.from_config(cfg)
-    wants_tracks = baseline == "constant-velocity"
-    if wants_tracks and not hasattr(dataset, "tracks"):
-        raise ValueError("the constant-velocity baseline needs the synthetic world's box tracks")
-    start = time.perf_counter()
-    with torch.no_grad():
-        for index in range(count):
-            batch = collate([dataset[index]])
-            if model is not None:
-                gpu_batch = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in batch.items()}
-                logits = model(gpu_batch)["occupancy"]
-                if baseline == "static-world":
-                    from .train.runner import predicted_labels
-                    present = predicted_labels(logits[0, 1:2], batch["occupancy"].shape[-3:])
-                    metric.update_labels(static_world(present, cfg), batch["occupancy"])
-                else:
-                    metric.update_logits(logits, gpu_batch["occupancy"])
-            else:
-                extra = {"tracks": dataset.tracks(index)} if wants_tracks else {}
-                # without a model, the static world starts from the ground-truth present frame
-                name = "oracle-static-world" if baseline == "static-world" else baseline
-                metric.update_labels(run_baseline(name, batch, cfg, **extra), batch["occupancy"])
-            if progress and ((index + 1) % 10 == 0 or index + 1 == count):
-                rate = (index + 1) / (time.perf_counter() - start)
-                progress(f"{index + 1}/{count} sequences  {rate:.1f}/s  "
-                         f"ETA {(count - index - 1) / rate:.0f} s")
+    check_source(baseline, model is not None)
+    if model is not None:
+        source = MODEL if baseline is None else OWN_PRESENT
+    else:
+        # without a model, the static world starts from the ground-truth present frame
+        source = "oracle-static-world" if baseline == "static-world" else baseline
+    count, metrics, _ = score_sources(cfg, [source], split, model=model, limit=limit,
+                                      device=device, progress=progress)
     result = {
         "preset": cfg.preset, "dataset": cfg.data.dataset, "split": split, "task": cfg.data.task,
         "sequences": count, "source": baseline if model is None else "model",
-        "metrics": metric.compute(),
+        "metrics": metrics[source].compute(),
     }
     if baseline is not None and model is not None:
         result["source"] = f"{baseline} (present from the model)"
@@ -70,3 +157,113 @@ def evaluate(cfg: Config, split: str = "val", *, baseline: str | None = None, mo
         result["source"] = "static-world (present from ground truth)"
     return result
 
+
+# ------------------------------------------------------------------------ the demo's comparison
+
+def _finite(value: float) -> float | None:
+    return float(value) if isinstance(value, (int, float)) and math.isfinite(value) else None
+
+
+def gmo_scores(metric: OccupancyMetric) -> dict[str, float | None]:
+    """``{"iou_c", "iou_f", "iou_f_pooled"}`` of the GMO class in percent; undefined -> None."""
+    values = metric.compute()
+    return {key: _finite(values[name]) for key, name in GMO_KEYS.items()}
+
+
+def _block(count: int, metrics: dict[str, OccupancyMetric]) -> dict[str, Any]:
+    empty = dict.fromkeys(GMO_KEYS)
+    return {"val_sequences": count, "model": gmo_scores(metrics[MODEL]),
+            "baselines": {name: gmo_scores(metrics[name]) if name in metrics else dict(empty)
+                          for name in COMPARED_BASELINES}}
+
+
+def compare_with_baselines(cfg: Config, model, limit: int | None = None,
+                           progress: Callable[[str], None] | None = None, *, split: str = "val",
+                           device: str | torch.device = "cpu", prefix: int | None = None,
+                           ) -> dict[str, Any]:
+    """The model and every baseline of ``COMPARED_BASELINES`` on the same first ``limit`` sequences.
+
+    One data pass (:func:`score_sources`): one read and one model forward per sequence.  Returns
+    ``{"val_sequences": N, "model": {iou_c, iou_f, iou_f_pooled}, "baselines": {name: {...}},
+    ...}`` with GMO IoUs in percent (None where undefined).  constant-velocity needs the synthetic
+    world; elsewhere its values are None and ``notes`` says why.  With ``prefix`` (e.g.
+    ``cfg.train.val_limit``), ``at_prefix`` holds the same block on the first ``prefix`` sequences.
+    """
+    sources = [MODEL, OWN_PRESENT, "all-free", "oracle-static-world"]
+    notes = []
+    if cfg.data.dataset == "synthetic":
+        sources.append("constant-velocity")
+    else:
+        notes.append(f"constant-velocity skipped: it needs the synthetic world's box tracks "
+                     f"(data.dataset={cfg.data.dataset})")
+    count, metrics, early = score_sources(cfg, sources, split, model=model, limit=limit,
+                                          device=device, progress=progress, prefix=prefix)
+    summary = _block(count, metrics)
+    summary.update({"split": split, "preset": cfg.preset, "dataset": cfg.data.dataset,
+                    "class": "gmo", "unit": "percent"})
+    summary["verdict"] = verdict(summary)
+    if notes:
+        summary["notes"] = notes
+    if early is not None:
+        summary["at_prefix"] = _block(prefix, early)
+    return summary
+
+
+def verdict(summary: dict[str, Any]) -> str:
+    """One line: the model's ~IoU_f against static-world-own-present, as a relative percentage."""
+    mine = summary["model"]["iou_f_pooled"]
+    base = summary["baselines"][OWN_PRESENT]["iou_f_pooled"]
+    head = (f"model ~IoU_f {_fmt(mine).strip()} vs static-world-own-present {_fmt(base).strip()} "
+            f"(GMO, {summary['val_sequences']} sequences): ")
+    if mine is None or base is None:
+        return head + "undefined (no GMO in the labels or predictions)"
+    if base == 0:
+        return head + ("baseline is 0, relative change undefined; model better" if mine > 0
+                       else "both 0: the model forecasts no moving object correctly")
+    rel = 100.0 * (mine - base) / base
+    word = "better than" if rel > 0 else "worse than" if rel < 0 else "equal to"
+    return head + f"{rel:+.1f}% relative: the model is {word} copying its own present forward"
+
+
+def _fmt(value: float | None) -> str:
+    return f"{value:7.2f}" if value is not None else "      -"
+
+
+def format_comparison(summary: dict[str, Any]) -> str:
+    """The side-by-side table (rows model + baselines; GMO IoU_c, IoU_f, ~IoU_f %) and verdict."""
+    width = max(len(name) for name in (MODEL, *COMPARED_BASELINES)) + 2
+    lines = [f"GMO IoU (%) on {summary['val_sequences']} {summary.get('split', 'val')} sequences",
+             f"{'':{width}s} {'IoU_c':>7s} {'IoU_f':>7s} {'~IoU_f':>7s}"]
+    rows = [(MODEL, summary["model"])] + list(summary["baselines"].items())
+    for name, row in rows:
+        lines.append(f"{name:{width}s} " + " ".join(_fmt(row[k]) for k in GMO_KEYS))
+    lines += [f"note: {note}" for note in summary.get("notes", [])]
+    lines.append(f"verdict: {summary.get('verdict') or verdict(summary)}")
+    return "\n".join(lines)
+
+
+def save_summary(summary: dict[str, Any], path: str | Path) -> Path:
+    """Write ``summary`` as strict JSON (NaN / inf become null); returns the path."""
+    def clean(x: Any) -> Any:
+        if isinstance(x, float) and not math.isfinite(x):
+            return None
+        if isinstance(x, dict):
+            return {k: clean(v) for k, v in x.items()}
+        if isinstance(x, (list, tuple)):
+            return [clean(v) for v in x]
+        return x
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(clean(summary), indent=2, allow_nan=False, default=str) + "\n")
+    return path
+
+
+def baseline_lines(block: dict[str, Any], key: str = "iou_f_pooled") -> dict[str, float]:
+    """``{baseline: value}`` of one metric of a summary block, undefined ones left out (curves)."""
+    return {name: row[key] for name, row in block["baselines"].items() if row[key] is not None}
+
+
+__all__ = ["COMPARED_BASELINES", "GMO_KEYS", "baseline_lines", "check_source",
+           "compare_with_baselines", "evaluate", "format_comparison", "gmo_scores", "save_summary",
+           "score_sources", "verdict"]
