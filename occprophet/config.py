@@ -115,6 +115,9 @@ class ModelConfig(_Strict):
     # temporal alignment
     warp_mode: WarpMode = "bilinear"
     # voxel side
+    # "batch" as upstream (SyncBN across GPUs); "group" for one-sample-per-worker training, where
+    # BatchNorm's running statistics do not match its per-sequence batch statistics
+    voxel_norm: Literal["batch", "group"] = "batch"
     voxel_channels: int = Field(32, ge=1)  # C
     representation: Representation = "e4a"
     observer: bool = True
@@ -167,6 +170,9 @@ class DataConfig(_Strict):
     val_sequences: int = Field(5119, ge=1)
     num_workers: int = Field(2, ge=0)  # DataLoader worker processes per training worker
     seed: int = 0
+    # sparse LiDAR depth targets (batch key ``depth``) of the real readers: "auto" = where the
+    # observed frames' LiDAR files exist, "on" = required (missing file is an error), "off" = never
+    depth_targets: Literal["auto", "on", "off"] = "auto"
 
 
 class TrainConfig(_Strict):
@@ -179,6 +185,7 @@ class TrainConfig(_Strict):
     warmup_iters: int = Field(500, ge=0)
     warmup_ratio: float = Field(1 / 3, gt=0, le=1)
     min_lr_ratio: float = Field(1e-3, ge=0, le=1)
+    lr_schedule: Literal["cosine-epoch", "cosine-step"] = "cosine-epoch"  # official: per epoch
     epochs: int = Field(24, ge=1)
     max_steps: int | None = Field(None, ge=1)
     grad_clip: float = Field(35.0, gt=0)

@@ -99,14 +99,21 @@ def test_backbone_lr_groups_and_schedule():
     n_params = sum(len(g["params"]) for g in optimizer.param_groups)
     assert n_params == sum(1 for p in model.parameters() if p.requires_grad)
     t = load_config("paper-nuscenes").train
-    assert lr_factor(0, 1000, t) == pytest.approx(1 / 3)          # warm-up starts at 1/3
-    assert lr_factor(500, 1000, t) == pytest.approx(1.0)          # reaches base at iter 500
-    assert lr_factor(12 * 1000, 1000, t) == pytest.approx(0.5 * (1 + 1e-3))  # half-way cosine
-    assert lr_factor(24 * 1000, 1000, t) == pytest.approx(1e-3)   # ends at min_lr_ratio
-    scheduler = build_scheduler(optimizer, 10, cfg.train)
+    assert lr_factor(0, 1000, 24000, t) == pytest.approx(1 / 3)          # warm-up starts at 1/3
+    assert lr_factor(500, 1000, 24000, t) == pytest.approx(1.0)          # reaches base at iter 500
+    assert lr_factor(12 * 1000, 1000, 24000, t) == pytest.approx(0.5 * (1 + 1e-3))  # half-way
+    assert lr_factor(12 * 1000 + 999, 1000, 24000, t) == pytest.approx(0.5 * (1 + 1e-3))  # per epoch
+    assert lr_factor(24 * 1000, 1000, 24000, t) == pytest.approx(1e-3)   # ends at min_lr_ratio
+    # a run cut to 6000 steps by max_steps anneals over its own length, not the 24 epochs
+    assert lr_factor(3000, 1000, 6000, t) == pytest.approx(0.5 * (1 + 1e-3))
+    # ... and one longer than its epochs does not collapse to min_lr after the last epoch
+    assert lr_factor(2000, 1000, 48000, t) > 0.99
+    step_t = t.model_copy(update={"lr_schedule": "cosine-step"})
+    assert lr_factor(12 * 1000 + 500, 1000, 24000, step_t) < lr_factor(12 * 1000, 1000, 24000, step_t)
+    scheduler = build_scheduler(optimizer, 10, 100, cfg.train)
     optimizer.step()
     scheduler.step()
-    assert optimizer.param_groups[1]["lr"] == pytest.approx(cfg.train.lr * lr_factor(1, 10, cfg.train))
+    assert optimizer.param_groups[1]["lr"] == pytest.approx(cfg.train.lr * lr_factor(1, 10, 100, cfg.train))
 
 
 def test_bf16_autocast_on_image_side_keeps_voxel_part_fp32():

@@ -45,6 +45,32 @@ class ConvNormAct(nn.Sequential):
         super().__init__(*layers)
 
 
+def group_norm_groups(channels: int, max_groups: int = 32, min_group_size: int = 4) -> int:
+    """Groups of the GroupNorm that replaces a BatchNorm: the most groups (<= ``max_groups``)
+    that divide ``channels`` and keep at least ``min_group_size`` channels each (1 at worst)."""
+    limit = max(1, min(max_groups, channels // min_group_size))
+    return max(g for g in range(1, limit + 1) if channels % g == 0)
+
+
+def batch_norm_to_group_norm(module: nn.Module) -> nn.Module:
+    """Replace every BatchNorm1d/2d/3d under ``module`` by a GroupNorm of the same width.
+
+    Why: with one sample per worker (our CPU runs; no SyncBatchNorm on gloo), BatchNorm over
+    B*T = 3 frames of one sequence learns within-sequence statistics that its running averages
+    do not reproduce at eval time; the scene/condition vectors (spatial size 1) are hit hardest.
+    GroupNorm has no batch dependence.  The affine parameters are the same (2 per channel), so
+    parameter counts and MACs do not change; only the running-statistics buffers go.
+    """
+    for name, child in module.named_children():
+        if isinstance(child, nn.modules.batchnorm._BatchNorm):
+            c = child.num_features
+            norm = nn.GroupNorm(group_norm_groups(c), c, eps=child.eps, affine=child.affine)
+            setattr(module, name, norm)
+        else:
+            batch_norm_to_group_norm(child)
+    return module
+
+
 def count_parameters(module: nn.Module, trainable_only: bool = True) -> int:
     """Number of parameters (the paper's N_p counts trainable ones)."""
     return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)

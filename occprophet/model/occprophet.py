@@ -25,6 +25,7 @@ from ..geometry import past_to_present, pose_channels, warp_to_present
 from .branch import ForecastBranch
 from .heads import FlowHead, OccupancyHead
 from .image_encoder import ImageEncoder
+from .layers import batch_norm_to_group_norm
 from .lift import LiftSplat
 from .losses import LossWeights, total_loss
 from .ocfnet import OCFNetForecaster
@@ -87,6 +88,8 @@ class OccupancyForecaster(nn.Module):
             self.voxel_net = OCFNetForecaster(
                 motion_channels, m.past_frames, m.output_frames, m.num_classes,
                 channels=m.ocfnet_channels, fpn_channels=m.ocfnet_fpn_channels)
+        if m.voxel_norm == "group":
+            batch_norm_to_group_norm(self.voxel_net)
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
         images = batch["images"][:, : self.past_frames]                # (B, T, N, 3, H, W)

@@ -3,6 +3,11 @@
 AdamW (lr 3e-4, wd 0.01 on every parameter), the ResNet trunk at lr x0.1, grad-clip 35, and
 mmcv's schedule: cosine annealing stepped **per epoch** down to ``min_lr_ratio * lr``, with a
 per-iteration linear warm-up from ``warmup_ratio * lr`` over the first ``warmup_iters``.
+
+The cosine spans the run's real length (``train.max_steps`` when set, else ``epochs``), so a
+run cut short or stretched by ``max_steps`` still anneals from lr to ``min_lr_ratio * lr`` over
+its own steps.  ``lr_schedule="cosine-step"`` anneals every iteration instead of every epoch: the
+same curve without the staircase, which matters when a run has only a few epochs.
 """
 
 from __future__ import annotations
@@ -19,17 +24,21 @@ def build_optimizer(model: torch.nn.Module, t: TrainConfig) -> torch.optim.AdamW
                              lr=t.lr, weight_decay=t.weight_decay)
 
 
-def lr_factor(iteration: int, iters_per_epoch: int, t: TrainConfig) -> float:
-    """Multiplier of each group's base lr at a (0-based) iteration."""
-    epoch = min(iteration // max(iters_per_epoch, 1), t.epochs)
-    cosine = t.min_lr_ratio + 0.5 * (1 - t.min_lr_ratio) * (1 + math.cos(math.pi * epoch / t.epochs))
+def lr_factor(iteration: int, iters_per_epoch: int, total_iters: int, t: TrainConfig) -> float:
+    """Multiplier of each group's base lr at a (0-based) iteration of a ``total_iters`` run."""
+    iters_per_epoch, total_iters = max(iters_per_epoch, 1), max(total_iters, 1)
+    if t.lr_schedule == "cosine-step":
+        progress = min(iteration / total_iters, 1.0)
+    else:  # official: constant within an epoch
+        progress = min((iteration // iters_per_epoch) * iters_per_epoch / total_iters, 1.0)
+    cosine = t.min_lr_ratio + 0.5 * (1 - t.min_lr_ratio) * (1 + math.cos(math.pi * progress))
     if iteration < t.warmup_iters:
         warm = 1 - (1 - iteration / t.warmup_iters) * (1 - t.warmup_ratio)
         return cosine * warm
     return cosine
 
 
-def build_scheduler(optimizer: torch.optim.Optimizer, iters_per_epoch: int,
+def build_scheduler(optimizer: torch.optim.Optimizer, iters_per_epoch: int, total_iters: int,
                     t: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
     return torch.optim.lr_scheduler.LambdaLR(
-        optimizer, lambda it: lr_factor(it, iters_per_epoch, t))
+        optimizer, lambda it: lr_factor(it, iters_per_epoch, total_iters, t))

@@ -121,7 +121,7 @@ class TrainRunner:
             t, self.sampler.per_rank)
 
         self.optimizer = build_optimizer(self.model, t)
-        self.scheduler = build_scheduler(self.optimizer, self.steps_per_epoch, t)
+        self.scheduler = build_scheduler(self.optimizer, self.steps_per_epoch, self.total_steps, t)
         self.scaler = torch.amp.GradScaler(self.device.type, enabled=t.precision == "fp16")
         self.state = LoopState()
         self._epoch_iter = None
