@@ -98,6 +98,9 @@ class LossConfig(_Strict):
     occupancy_weight: float = Field(0.5, ge=0)
     flow_weight: float = Field(0.05, ge=0)
     class_weight: float = Field(5.0, gt=0)
+    # BEVDepth-style depth supervision of the lift's depth bins from the batch's sparse ``depth``
+    # targets (BCE vs one-hot, BEVDepth uses 3.0); 0 = off, as the official OccProphet recipe
+    depth_weight: float = Field(0.0, ge=0)
 
 
 class ModelConfig(_Strict):

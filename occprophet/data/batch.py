@@ -47,12 +47,14 @@ def sequence_frames(cfg: Config) -> int:
 
 
 def random_batch(cfg: Config, batch_size: int = 1, device: str | torch.device = "cpu",
-                 seed: int = 0) -> dict:
+                 seed: int = 0, depth: bool | None = None) -> dict:
     """A contract-shaped batch with a real rig geometry and random content.
 
     For profiling, latency measurement and unit tests: the geometry is the nuScenes-like rig
     (so lifted points land in the grid), the ego drives forward at ~5 m/s, images and labels
     are noise.  Works on the ``meta`` device (values are then undefined, shapes exact).
+    ``depth`` (default: when ``cfg.loss.depth_weight > 0``) adds the optional ``depth`` key:
+    30 % of the pixels hold a uniform depth in [0, depth_stop + depth_start) m, the rest 0.
     """
     m, g = cfg.model, cfg.grid
     b, t, s, n = batch_size, m.past_frames, sequence_frames(cfg), cfg.cameras.num_cameras
@@ -69,6 +71,10 @@ def random_batch(cfg: Config, batch_size: int = 1, device: str | torch.device = 
         "flow": ((b, s, 3, fx, fy, fz), torch.float32),
         "flow_valid": ((b, s, fx, fy, fz), torch.bool),
     }
+    if depth is None:
+        depth = cfg.loss.depth_weight > 0
+    if depth:
+        shapes["depth"] = ((b, t, n, h, w), torch.float32)
     if torch.device(device).type == "meta":
         batch = {key: torch.empty(shape, dtype=dt, device="meta") for key, (shape, dt) in shapes.items()}
     else:
@@ -87,6 +93,10 @@ def random_batch(cfg: Config, batch_size: int = 1, device: str | torch.device = 
             "flow": torch.randn(shapes["flow"][0], generator=gen),
             "flow_valid": torch.rand(shapes["flow_valid"][0], generator=gen) < 0.1,
         }
+        if depth:
+            measured = torch.rand(shapes["depth"][0], generator=gen) < 0.3
+            metres = torch.rand(shapes["depth"][0], generator=gen) * (m.depth_stop + m.depth_start)
+            cpu["depth"] = torch.where(measured, metres, torch.zeros(()))
         batch = {key: v.to(device) for key, v in cpu.items()}
     batch.update(sequence_id=[f"random-{seed}-{i}" for i in range(b)],
                  present_token=[f"random-{seed}-{i}-t" for i in range(b)],

@@ -188,8 +188,14 @@ class LiftSplat(nn.Module):
 
     def forward(
         self, feats: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor, img_aug: torch.Tensor,
-    ) -> torch.Tensor:
-        """feats (B, T, N, Cin, h, w) + camera geometry (B, T, N, ...) -> (B, T, Cc, X, Y, Z)."""
+        return_depth: bool = False,
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """feats (B, T, N, Cin, h, w) + camera geometry (B, T, N, ...) -> (B, T, Cc, X, Y, Z).
+
+        ``return_depth``: also return the depth distribution (B, T, N, D, h, w), softmax
+        probabilities over the bins ``depth_values`` (a view of what is lifted; for depth
+        supervision).  Nothing is kept on the module.
+        """
         batch, frames, cams, _, feat_h, feat_w = feats.shape
         if (feat_h, feat_w) != self.feat_size:
             raise ValueError(f"feature map {feat_h}x{feat_w} does not match image {self.image_size} "
@@ -216,4 +222,7 @@ class LiftSplat(nn.Module):
             ))  # (1, Cc, X, Y, Z)
             del frustum_feats  # free it before the next frame's product is built
         voxels = torch.cat(volumes, dim=0)  # (B*T, Cc, X, Y, Z)
-        return voxels.reshape(batch, frames, self.out_channels, *self.grid_shape)
+        voxels = voxels.reshape(batch, frames, self.out_channels, *self.grid_shape)
+        if return_depth:
+            return voxels, depth.reshape(batch, frames, cams, bins, feat_h, feat_w)
+        return voxels

@@ -2,11 +2,14 @@
 
 This is what the official code actually optimises (paper: "follows Cam4DOcc"):
 ``L = 0.5 * CE_w(occupancy) + 0.05 * SmoothL1(flow)`` with class weights [1, 5, (5)].  No
-Lovasz / scal / depth terms (those are dead code upstream).
+Lovasz / scal / depth terms (those are dead code upstream).  An optional BEVDepth-style depth
+term (:func:`depth_loss`, ``loss.depth_weight``, default 0 = off) supervises the lift's depth
+distribution with the batch's sparse ``depth`` targets.
 """
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -90,14 +93,97 @@ def flow_loss(pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> 
     return per_elem.sum() / count
 
 
+def downsample_min_depth(target: torch.Tensor, stride: int,
+                         feat_size: tuple[int, int] | None = None) -> torch.Tensor:
+    """Per (stride x stride) patch the smallest positive depth, 0 where the patch has none.
+
+    target (..., H, W) metres, 0 = no measurement -> (..., h, w) with (h, w) = ``feat_size``
+    (default ceil(H / stride), ceil(W / stride), as the image encoder; the target is padded with
+    "no measurement" up to h*stride x w*stride).  BEVDepth's ``get_downsampled_gt_depth`` step.
+    Static shapes only (runs on ``meta``).
+    """
+    *lead, height, width = target.shape
+    feat_h, feat_w = feat_size or (-(-height // stride), -(-width // stride))
+    pad_h, pad_w = feat_h * stride - height, feat_w * stride - width
+    if pad_h < 0 or pad_w < 0:
+        raise ValueError(f"depth target {height}x{width} is larger than the feature map "
+                         f"{feat_h}x{feat_w} at stride {stride}")
+    target = target.float()
+    if pad_h or pad_w:
+        target = F.pad(target, (0, pad_w, 0, pad_h))
+    patches = target.reshape(*lead, feat_h, stride, feat_w, stride)
+    measured = patches > 0                                               # also drops NaN
+    nearest = torch.where(measured, patches, torch.full_like(patches, float("inf")))
+    nearest = nearest.amin(dim=(-3, -1))                                 # (..., h, w)
+    return torch.where(torch.isinf(nearest), torch.zeros_like(nearest), nearest)
+
+
+def depth_bin_targets(depth: torch.Tensor, start: float, step: float,
+                      bins: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Depths (metres, any shape) -> (bin index int64, valid bool), both of ``depth``'s shape.
+
+    Bin i covers [start + i*step, start + (i+1)*step): its lower edge is ``LiftSplat.depth_values[i]``,
+    the depth the lift places that bin's features at.  ``floor((d - start) / step)`` is exactly
+    BEVDepth's ``(d - (start - step)) / step`` truncated, minus its dropped class 0.  Valid =
+    start <= d < start + bins*step (0, "no measurement", is below any start > 0; an invalid
+    pixel's index is 0, to be masked by ``valid``).
+    """
+    index = torch.floor((depth - start) / step)
+    valid = (depth > 0) & (index >= 0) & (index < bins)
+    index = torch.where(valid, index, torch.zeros_like(index)).long()
+    return index, valid
+
+
+def depth_loss(pred: torch.Tensor, target: torch.Tensor, start: float, step: float,
+               stride: int) -> torch.Tensor:
+    """BEVDepth's depth loss: BCE of the depth distribution against one-hot bins, valid pixels only.
+
+    pred (..., D, h, w) probabilities (softmax over D); target (..., H, W) metres along the camera
+    z axis at network pixels, 0 = none, with the same leading dims.  The target is reduced to the
+    feature map by :func:`downsample_min_depth`, binned by :func:`depth_bin_targets`, one-hot
+    encoded, and ``sum over valid pixels and bins of BCE(pred, onehot) / max(1, valid pixels)`` is
+    returned (BEVDepth: ``binary_cross_entropy(..., reduction='none').sum() / max(1.0, fg_num)``).
+    With no valid pixel it is an exact 0 that still carries a graph.  Computed in fp32 with
+    autocast off (the image side may run under bf16).  Static shapes (masking by ``where``).
+    """
+    bins, feat_h, feat_w = pred.shape[-3:]
+    if target.shape[:-2] != pred.shape[:-3]:
+        raise ValueError(f"depth prediction {tuple(pred.shape)} and target {tuple(target.shape)} "
+                         "disagree on the leading dims")
+    index, valid = depth_bin_targets(downsample_min_depth(target, stride, (feat_h, feat_w)),
+                                     start, step, bins)                 # (..., h, w)
+    no_autocast = (torch.autocast(pred.device.type, enabled=False)
+                   if pred.device.type in ("cuda", "cpu") else contextlib.nullcontext())
+    with no_autocast:
+        prob = pred.float()
+        bin_ids = torch.arange(bins, device=pred.device)[:, None, None]  # (D, 1, 1)
+        onehot = (index.unsqueeze(-3) == bin_ids).float()                # (..., D, h, w)
+        mask = valid.unsqueeze(-3).expand_as(prob)
+        prob = torch.where(mask, prob, torch.full_like(prob, 0.5))       # keep masked BCE finite
+        per_elem = F.binary_cross_entropy(prob, onehot, reduction="none")
+        per_elem = torch.where(mask, per_elem, torch.zeros_like(per_elem))
+        return per_elem.sum() / valid.sum().clamp_min(1)
+
+
+@dataclass(frozen=True)
+class DepthBins:
+    """The lift's depth bins as the depth loss needs them: bin i starts at start + i*step; the
+    feature map is the network image at ``stride``.  The bin count is the prediction's D."""
+
+    start: float = 2.0
+    step: float = 0.5
+    stride: int = 16
+
+
 @dataclass(frozen=True)
 class LossWeights:
-    """Loss factors; defaults are the official effective ones (0.5 CE, 0.5*0.1 SmoothL1)."""
+    """Loss factors; defaults are the official effective ones (0.5 CE, 0.5*0.1 SmoothL1, no depth)."""
 
     occupancy: float = 0.5
     flow: float = 0.05
     class_weight: float = 5.0
     ignore_index: int = IGNORE_INDEX
+    depth: float = 0.0  # BEVDepth-style depth BCE (``loss.depth_weight``); 0 = off
 
 
 def flow_validity(flow_target: torch.Tensor, ignore_value: float = IGNORE_INDEX) -> torch.Tensor:
@@ -106,14 +192,19 @@ def flow_validity(flow_target: torch.Tensor, ignore_value: float = IGNORE_INDEX)
 
 
 def total_loss(outputs: Mapping[str, torch.Tensor], batch: Mapping[str, torch.Tensor],
-               weights: LossWeights = LossWeights()) -> dict[str, torch.Tensor]:
-    """Weighted sum of both losses over all T' output slots.
+               weights: LossWeights = LossWeights(),
+               depth_bins: DepthBins = DepthBins()) -> dict[str, torch.Tensor]:
+    """Weighted sum of the losses over all T' output slots.
 
     outputs: ``occupancy`` logits (B, T', K, x, y, z) and optionally ``flow`` (B, T', 3, x, y, z).
     batch: ``occupancy`` uint8 (B, S, X, Y, Z) and ``flow`` (B, S, 3, x, y, z) over the whole
     sequence; the last T' frames are the targets (official ``gt[:, -T':]``).  The flow validity
     mask is ``batch['flow_valid']`` (B, S, x, y, z) when present, otherwise derived from the 255
     fill.  Returns {"loss", "loss_occupancy", "loss_flow"} (the parts already weighted).
+
+    With ``weights.depth > 0`` the outputs must hold ``depth`` probabilities (B, T, N, D, h, w)
+    and the batch ``depth`` targets (B, T, N, H, W) (the first T frames are used); the weighted
+    :func:`depth_loss` is added to the sum and returned as ``loss_depth``.
     """
     occ = outputs["occupancy"]
     slots = occ.shape[1]
@@ -127,4 +218,18 @@ def total_loss(outputs: Mapping[str, torch.Tensor], batch: Mapping[str, torch.Te
         valid = batch.get("flow_valid")
         valid = flow_validity(flow_target) if valid is None else valid[:, -slots:].bool()
         loss_flow = weights.flow * flow_loss(flow, flow_target, valid)
-    return {"loss": loss_occ + loss_flow, "loss_occupancy": loss_occ, "loss_flow": loss_flow}
+    losses = {"loss": loss_occ + loss_flow, "loss_occupancy": loss_occ, "loss_flow": loss_flow}
+    if weights.depth > 0:
+        if "depth" not in batch:
+            raise ValueError("loss.depth_weight > 0 needs depth targets: the batch has no 'depth' "
+                             "key (set data.depth_targets to 'auto' or 'on', with LiDAR data for "
+                             "the real readers, or loss.depth_weight=0)")
+        pred = outputs.get("depth")
+        if pred is None:
+            raise ValueError("loss.depth_weight > 0 but the model outputs no 'depth' distribution")
+        target = batch["depth"][:, :pred.shape[1]]
+        loss_depth = weights.depth * depth_loss(pred, target, depth_bins.start, depth_bins.step,
+                                                depth_bins.stride)
+        losses["loss"] = losses["loss"] + loss_depth
+        losses["loss_depth"] = loss_depth
+    return losses

@@ -27,7 +27,7 @@ from .heads import FlowHead, OccupancyHead
 from .image_encoder import ImageEncoder
 from .layers import batch_norm_to_group_norm
 from .lift import LiftSplat
-from .losses import LossWeights, total_loss
+from .losses import DepthBins, LossWeights, total_loss
 from .ocfnet import OCFNetForecaster
 from .variants import representation_factory
 
@@ -62,7 +62,10 @@ class OccupancyForecaster(nn.Module):
 
     ``forward(batch)`` reads the batch contract (``occprophet.data.batch``) and returns
     ``{"occupancy": (B, T', K, X', Y', Z') logits, "flow": (B, T', 3, X', Y', Z')}`` at the
-    feature grid; slot 1 is the present, slots 2.. the future frames.
+    feature grid; slot 1 is the present, slots 2.. the future frames.  With
+    ``loss.depth_weight > 0`` it also returns ``"depth"`` (B, T, N, D, h, w): the lift's depth
+    *probabilities* (softmax over the D bins; bf16 where the image side's autocast keeps softmax
+    in bf16, e.g. on CPU -- the depth loss casts to fp32) for the depth loss.
     """
 
     def __init__(self, cfg: Config) -> None:
@@ -72,7 +75,8 @@ class OccupancyForecaster(nn.Module):
         self.grid_lower, self.voxel_size = g.lower, (g.feature_voxel,) * 3
         self.warp_mode = m.warp_mode
         self.loss_weights = LossWeights(cfg.loss.occupancy_weight, cfg.loss.flow_weight,
-                                        cfg.loss.class_weight)
+                                        cfg.loss.class_weight, depth=cfg.loss.depth_weight)
+        self.depth_bins = DepthBins(m.depth_start, m.depth_step, m.image_stride)
         #: autocast dtype of the 2-D part (voxel modules, heads and losses stay fp32, as upstream)
         self.image_autocast = _AUTOCAST_DTYPES.get(cfg.train.precision)
 
@@ -99,8 +103,9 @@ class OccupancyForecaster(nn.Module):
         with self._image_autocast(images):
             feats = self.image_encoder(images.flatten(0, 2))            # (BTN, Cf, h, w)
             feats = feats.unflatten(0, (b, t, n))                       # (B, T, N, Cf, h, w)
-            voxels = self.lift(feats, *geometry)                        # (B, T, C, X, Y, Z)
-        voxels = voxels.float()
+            lifted = self.lift(feats, *geometry, return_depth=self.loss_weights.depth > 0)
+        voxels, depth = lifted if isinstance(lifted, tuple) else (lifted, None)
+        voxels = voxels.float()                                         # (B, T, C, X, Y, Z)
 
         # past frames into the present frame, then the motion cue as extra channels
         ego_motion = batch["ego_motion"].float()                        # (B, S, 4, 4)
@@ -110,10 +115,13 @@ class OccupancyForecaster(nn.Module):
         pose = pose_channels(ego_motion, t)                             # (B, T, 6)
         pose = pose[..., None, None, None].expand(*pose.shape, *voxels.shape[-3:])
         motion = torch.cat([voxels, pose], dim=2)                       # (B, T, C+6, X, Y, Z)
-        return self.voxel_net(motion)
+        outputs = self.voxel_net(motion)
+        if depth is not None:
+            outputs["depth"] = depth                                    # (B, T, N, D, h, w)
+        return outputs
 
     def loss(self, outputs: dict[str, torch.Tensor], batch: dict) -> dict[str, torch.Tensor]:
-        return total_loss(outputs, batch, self.loss_weights)
+        return total_loss(outputs, batch, self.loss_weights, self.depth_bins)
 
     def _image_autocast(self, like: torch.Tensor):
         if self.image_autocast is None or like.device.type == "meta":

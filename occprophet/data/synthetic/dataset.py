@@ -91,8 +91,12 @@ _MEAN = np.asarray(IMAGE_MEAN, np.float32)
 _STD = np.asarray(IMAGE_STD, np.float32)
 
 
-def to_sample(seq: SyntheticSequence, debug: bool = False) -> dict:
-    """The batch contract without the batch dimension (+ metadata strings)."""
+def to_sample(seq: SyntheticSequence, debug: bool = False, depth: bool = False) -> dict:
+    """The batch contract without the batch dimension (+ metadata strings).
+
+    ``depth`` adds the optional ``depth`` targets (T, N, H, W): the rendered camera-z depth in
+    metres, 0 for sky (dense, unlike LiDAR).  ``debug`` adds ``depth`` and ``hit`` (T, N, H, W).
+    """
     t, n = seq.images.shape[:2]
     images = ((seq.images - _MEAN) / _STD).transpose(0, 1, 4, 2, 3)  # (T,N,3,H,W)
     sample = {
@@ -108,8 +112,9 @@ def to_sample(seq: SyntheticSequence, debug: bool = False) -> dict:
         "present_token": seq.present_token,
         "dataset": "synthetic",
     }
-    if debug:
+    if depth or debug:
         sample["depth"] = torch.from_numpy(seq.depth)
+    if debug:
         sample["hit"] = torch.from_numpy(seq.hit)
     return sample
 
@@ -120,18 +125,21 @@ class SyntheticDataset(Dataset):
     ``len`` is ``cfg.data.train_sequences`` / ``val_sequences``; item ``i`` of a split is a pure
     function of (``cfg.data.seed``, split, i) (numpy ``SeedSequence`` of the three, so the splits
     are disjoint streams), identical in every process and worker.
-    ``debug=True`` adds ``depth`` (T, N, H, W) and ``hit`` (T, N, H, W) to each sample.
+    ``depth`` (default: ``cfg.data.depth_targets != "off"``; the renderer always has it) adds
+    the ``depth`` targets (T, N, H, W); ``debug=True`` adds ``depth`` and ``hit`` (T, N, H, W).
     ``ground_gso`` (default on, as Cam4DOcc's 3-class mapping counts driveable surface, sidewalk and
     terrain as GSO) labels the ground voxel layer as GSO in the 3-class tasks; off keeps it free.
     """
 
     def __init__(self, cfg: Config, split: str = "train", *, debug: bool = False,
-                 ground_gso: bool = True, visibility_filter: bool = True, density: float = 1.0):
+                 depth: bool | None = None, ground_gso: bool = True, visibility_filter: bool = True,
+                 density: float = 1.0):
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}; allowed: {', '.join(SPLITS)}")
         self.cfg = cfg
         self.split = split
         self.debug = debug
+        self.depth = cfg.data.depth_targets != "off" if depth is None else bool(depth)
         self.options = {"ground_gso": ground_gso, "visibility_filter": visibility_filter,
                         "density": density}
         self.length = cfg.data.train_sequences if split == "train" else cfg.data.val_sequences
@@ -162,7 +170,7 @@ class SyntheticDataset(Dataset):
         return self.sequence(index).tracks
 
     def __getitem__(self, index: int) -> dict:
-        return to_sample(self.sequence(index), debug=self.debug)
+        return to_sample(self.sequence(index), debug=self.debug, depth=self.depth)
 
 
 def bench(cfg: Config, n: int = 20, split: str = "train", start: int = 0) -> dict:
@@ -177,7 +185,7 @@ def bench(cfg: Config, n: int = 20, split: str = "train", start: int = 0) -> dic
         for i in range(start, start + n):
             seq = ds.sequence(i)
             t1 = time.perf_counter()
-            to_sample(seq)
+            to_sample(seq, depth=ds.depth)
             totals["tensor_s"] += time.perf_counter() - t1
             for k, v in seq.timings.items():
                 totals[k] += v
