@@ -171,9 +171,13 @@ def test_synthetic_depth_follows_depth_targets():
     from occprophet.data.synthetic import SyntheticDataset
     debug = SyntheticDataset(off, "train", debug=True)[0]
     assert {"depth", "hit"} <= set(debug)
-    sample = build_dataset(load_config("cpu-smoke"), "train")[0]  # "auto" (default)
+    # "auto" (default): only when the depth loss reads it
+    assert "depth" not in build_dataset(load_config("cpu-smoke"), "train")[0]
+    sample = build_dataset(load_config("cpu-smoke", {"loss.depth_weight": 3.0}), "train")[0]
     assert "depth" in sample and "hit" not in sample
     assert torch.equal(sample["depth"], debug["depth"])
+    on = load_config("cpu-smoke", {"data.depth_targets": "on"})
+    assert "depth" in build_dataset(on, "train")[0]
 
 
 def test_depth_supervision_adds_no_parameters_or_macs():
