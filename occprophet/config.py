@@ -172,6 +172,9 @@ class DataConfig(_Strict):
     train_sequences: int = Field(23930, ge=1)
     val_sequences: int = Field(5119, ge=1)
     num_workers: int = Field(2, ge=0)  # DataLoader worker processes per training worker
+    # synthetic world: multiplier of the agents (and street furniture) per 100 m of road; the
+    # label rules stay Cam4DOcc's. > 1 gives more GMO voxels per sample (the demo's easier world)
+    synthetic_density: float = Field(1.0, gt=0, le=4)
     seed: int = 0
     # sparse LiDAR depth targets (batch key ``depth``) of the real readers: "auto" = where the
     # observed frames' LiDAR files exist, "on" = required (missing file is an error), "off" = never

@@ -133,7 +133,7 @@ class SyntheticDataset(Dataset):
 
     def __init__(self, cfg: Config, split: str = "train", *, debug: bool = False,
                  depth: bool | None = None, ground_gso: bool = True, visibility_filter: bool = True,
-                 density: float = 1.0):
+                 density: float | None = None):
         if split not in SPLITS:
             raise ValueError(f"unknown split {split!r}; allowed: {', '.join(SPLITS)}")
         self.cfg = cfg
@@ -144,7 +144,7 @@ class SyntheticDataset(Dataset):
             cfg.data.depth_targets == "auto" and cfg.loss.depth_weight > 0)
         self.depth = wanted if depth is None else bool(depth)
         self.options = {"ground_gso": ground_gso, "visibility_filter": visibility_filter,
-                        "density": density}
+                        "density": cfg.data.synthetic_density if density is None else density}
         self.length = cfg.data.train_sequences if split == "train" else cfg.data.val_sequences
         self._last_tracks: tuple[int, BoxTracks] | None = None  # tracks of the last item made
 
