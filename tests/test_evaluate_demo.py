@@ -170,7 +170,8 @@ def test_summary_json_nan_is_null_and_verdict(tmp_path):
 
 
 def test_demo_minutes_scales_the_schedule():
-    cfg = load_config("cpu-demo")  # 400 train sequences, 2 epochs, val_every 100
+    cfg = load_config("cpu-demo", {"data.train_sequences": 400, "train.epochs": 2,
+                                   "train.val_every": 100})
     assert demo_schedule(cfg, 15, workers=2) == {
         "max_steps": 400, "val_every": 100, "validations": 4, "nominal_steps": 400,
         "nominal_val_every": 100}

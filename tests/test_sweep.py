@@ -37,10 +37,13 @@ def _write(tmp_path, text: str) -> Path:
 
 def test_shipped_specs_validate_and_compose_every_trial_at_paper_and_cpu_size():
     names = sorted(p.stem for p in SPACES.glob("*.yaml"))
-    assert names == ["components", "downsample_depth", "forecaster", "hpo", "representation"]
+    assert names == ["components", "cpu-recipe", "downsample_depth", "forecaster", "hpo",
+                     "representation"]
     for path in SPACES.glob("*.yaml"):
         spec = load_spec(path)
-        assert spec.preset == "paper-r18" and spec.metric == "val/iou_f_pooled/gmo"
+        # the paper's tables sit on the paper's ResNet18 config; the CPU recipe ladder on cpu-smoke
+        assert spec.preset == ("cpu-smoke" if path.stem == "cpu-recipe" else "paper-r18")
+        assert spec.metric == "val/iou_f_pooled/gmo"
         for preset in (None, "cpu-smoke"):
             SweepPlan(spec=spec, source=str(path), preset=preset).check()
 

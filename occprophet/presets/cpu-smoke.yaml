@@ -1,5 +1,7 @@
 description: >
   Tiny, for tests: the full architecture with every width shrunk; a train step takes about a second on one core.
+  Carries the CPU training recipe the cpu-* presets share (found with the project's own sweeps; README "A CPU
+  recipe that learns"): GroupNorm in the voxel part, lr 4e-3 on every parameter with a per-step cosine, class weight 20.
 base: paper-nuscenes
 grid: {lower: [-12.8, -12.8, -2.0], upper: [12.8, 12.8, 4.4], label_voxel: 0.8, feature_stride: 2}
 cameras: {image_size: [32, 64]}
@@ -17,5 +19,14 @@ model:
   channels_per_head: 8
   ocfnet_channels: 8
   ocfnet_fpn_channels: 12
+  # one sample per worker and no SyncBN on CPU: BatchNorm's eval statistics do not match training
+  voxel_norm: group
+loss:
+  class_weight: 20.0   # the official 5 leaves short runs predicting all-free
 data: {dataset: synthetic, train_sequences: 64, val_sequences: 16, num_workers: 0}
-train: {warmup_iters: 10, epochs: 1}
+train:
+  lr: 4.0e-3
+  backbone_lr_mult: 1.0   # no pretrained trunk here: it learns at the full rate
+  lr_schedule: cosine-step
+  warmup_iters: 10
+  epochs: 1

@@ -1,0 +1,66 @@
+"""The learnability ladder: real training on the synthetic world, scored with the benchmark metric.
+
+1. *memorise*: two fixed training sequences, trained for 200 steps (the loss falls > 10x), must be
+   reproduced on those same sequences (IoU_c and ~IoU_f >= 50; the run gives ~60 / ~60, and 77 /
+   79 after 360 steps).  Before the GroupNorm and schedule fixes this run scored ~2.  If it fails,
+   something on the training path (lift, warp, branches, loss, schedule, normalisation) is broken.
+2. *generalise*: a short run on fresh sequences must beat the non-learned references on held-out
+   sequences: all-free (0) and the static world built from the model's own present frame.
+
+Both run the real ``TrainRunner`` (the same steps Ray workers run) in-process, on one thread.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from occprophet.config import load_config
+from occprophet.data import collate
+from occprophet.evaluate import gmo_scores, score_sources
+from occprophet.metrics import OccupancyMetric
+from occprophet.train.runner import TrainRunner
+
+#: memorising 2 sequences: no augmentation in the synthetic world, so each step sees one of them
+MEMORISE = {"data.train_sequences": 2, "data.val_sequences": 2, "train.max_steps": 200,
+            "train.figures": False, "data.num_workers": 0}
+
+
+@pytest.mark.slow
+def test_memorise_two_sequences():
+    cfg = load_config("cpu-smoke", MEMORISE)
+    runner = TrainRunner(cfg)
+    samples = [collate([runner.train_set[i]]) for i in range(len(runner.train_set))]
+    first = last = None
+    for step in range(cfg.train.max_steps):
+        stats = runner.train_step(samples[step % len(samples)])
+        first = stats["loss_occupancy"] if first is None else first
+        last = stats["loss_occupancy"]
+    runner.model.eval()
+    metric = OccupancyMetric.from_config(cfg)
+    with torch.no_grad():
+        for batch in samples:
+            metric.update_logits(runner.model(batch)["occupancy"], batch["occupancy"])
+    scores = gmo_scores(metric)
+    print(f"memorise: loss_occupancy {first:.4f} -> {last:.4f}, {scores}")
+    assert last < 0.1 * first
+    assert scores["iou_c"] >= 50 and scores["iou_f_pooled"] >= 50, scores
+
+
+@pytest.mark.slow
+def test_short_run_beats_the_baselines_on_held_out_sequences():
+    cfg = load_config("cpu-smoke", {"data.train_sequences": 400, "data.val_sequences": 40,
+                                    "train.max_steps": 200, "train.figures": False,
+                                    "data.num_workers": 0, "data.synthetic_density": 2.0,
+                                    "loss.depth_weight": 3.0})
+    runner = TrainRunner(cfg)
+    for _ in range(cfg.train.max_steps):
+        runner.train_step(runner.next_batch())
+    count, metrics, _ = score_sources(
+        cfg, ["model", "static-world-own-present", "all-free"], split="val", model=runner.model)
+    scores = {name: gmo_scores(m) for name, m in metrics.items()}
+    print(f"generalise on {count} held-out sequences: {scores}")
+    model, own_present = scores["model"], scores["static-world-own-present"]
+    assert scores["all-free"]["iou_f_pooled"] == 0
+    assert model["iou_c"] > 5
+    assert model["iou_f_pooled"] > own_present["iou_f_pooled"] > 0
