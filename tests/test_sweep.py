@@ -14,6 +14,7 @@ import pytest
 import yaml
 from mlflow import MlflowClient
 
+from occprophet.config import load_config
 from occprophet.model.variants import COMPONENT_VARIANTS
 from occprophet.sweep import (SweepPlan, SweepSettings, SweepSpecError, build_table, load_spec,
                               run_sweep, to_csv, to_markdown)
@@ -61,7 +62,8 @@ def test_trial_config_composition_order(tmp_path):
     assert (cfg.model.representation, cfg.model.forecaster, cfg.train.seed) == ("tpv", "linear", 5)
     assert cfg.train.epochs == 24 and cfg.model.voxel_channels == 16  # budget, then --set
     demo = SweepPlan(spec=spec, source="x", preset="cpu-demo").trial_config("bev", seed=2)
-    assert demo.train.epochs == 2  # a replacement preset keeps its own schedule
+    own = load_config("cpu-demo").train
+    assert demo.train.epochs == own.epochs != 24  # a replacement preset keeps its own schedule
     later = SweepPlan(spec=spec, source="x", overrides=["model.representation=bev"])
     assert later.trial_config("tpv", 2).model.representation == "bev"  # --set wins
 
