@@ -38,6 +38,27 @@ def padded_size(size: int, divisor: int) -> int:
     return max(make_divisible(size, divisor), -(-size // divisor) * divisor)
 
 
+def _upsample_conv(up: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """``up(x)`` (trilinear x2 -> ConvNormAct) in the memory formats that are fast on CPU.
+
+    ``x`` is TAF's output, channels_last_3d per frame.  On CPU the upsample and the 3x3x3 conv
+    both take their channels-last kernels (the upsample's forward is several times faster, the
+    conv ~20 % at these widths), and the conv output is made contiguous before the norm: the
+    channels-last BatchNorm kernel accumulates its statistics less accurately, and the skip add
+    and the next TAF expect NCDHW.  Elsewhere (CUDA: not measured; meta) the input is made
+    NCDHW first, which is what the upsample did internally before.  Same modules and the same
+    function as ``up(x)``; only float rounding differs (tests/test_speed_equivalence.py).
+    """
+    upsample, block = up
+    if x.device.type != "cpu" or not isinstance(block[0], nn.Conv3d):
+        return block(upsample(x.contiguous()))
+    conv, *norm_act = block
+    x = conv(upsample(x)).contiguous()
+    for layer in norm_act:
+        x = layer(x)
+    return x
+
+
 class E4A(nn.Module):
     """(B, T, Cin, X, Y, Z) -> (B, T, C, X, Y, Z), C = ``embed_dims``.
 
@@ -89,7 +110,7 @@ class E4A(nn.Module):
 
         for fusion, up, skip in zip(self.fusions, self.decoder, reversed(skips)):
             x = fusion(x.view(b, t, *x.shape[1:]))                   # (B, T, E_i, ...)
-            x = up(x.flatten(0, 1)) + skip                           # (BT, E_i/2, 2x ...)
+            x = _upsample_conv(up, x.flatten(0, 1)) + skip           # (BT, E_i/2, 2x ...)
 
         x = x[..., :size[0], :size[1], :size[2]]                     # unpad
         return x.reshape(b, t, *x.shape[1:])                         # (B, T, C, X, Y, Z)

@@ -19,6 +19,10 @@ from .layers import ConvNormAct
 class TriplingAttentionFusion(nn.Module):
     """TAF on U (B, T, E, X, Y, Z) -> (B, T, E, X, Y, Z).
 
+    Memory-format contract: the output is laid out (B, T, X, Y, Z, E), i.e. ``out.flatten(0, 1)``
+    is a ``channels_last_3d`` (B*T, E, X, Y, Z) tensor (and a view).  Use ``reshape``, not
+    ``view``, to merge E with a spatial axis.
+
     Scene and height branches use BatchNorm on per-frame vectors, so training needs B*T >= 2.
     """
 
@@ -53,10 +57,14 @@ class TriplingAttentionFusion(nn.Module):
         height = height.view(b, t, e, z).permute(0, 3, 1, 2)                 # (B, Z, T, E)
         height = self.ta_height(height)                                      # (B, Z, T, E)
 
-        # broadcast sum: BEV[x, y] + scene + height[z]
-        out = (bev.permute(0, 3, 4, 1, 2)[..., None]                         # (B, T, E, X, Y, 1)
-               + scene[:, :, :, None, None, None]                            # (B, T, E, 1, 1, 1)
-               + height.permute(0, 2, 3, 1)[:, :, :, None, None, :])         # (B, T, E, 1, 1, Z)
+        # broadcast sum: (BEV[x, y] + scene) + height[z], written straight into (B, T, X, Y, Z, E)
+        # memory order, so each frame of the result is a channels_last_3d (E, X, Y, Z) volume: the
+        # decoder's trilinear upsample has a fast path for exactly that layout, and folding T into
+        # the batch stays a view.  Same two additions in the same order as the plain broadcast.
+        bev_scene = bev.permute(0, 3, 1, 2, 4).contiguous() + scene[:, :, None, None, :]
+        out = (bev_scene[:, :, :, :, None, :]                                # (B, T, X, Y, 1, E)
+               + height.permute(0, 2, 1, 3)[:, :, None, None, :, :])        # (B, T, 1, 1, Z, E)
+        out = out.contiguous().permute(0, 1, 5, 2, 3, 4)  # no-op copy-wise  # (B, T, E, X, Y, Z)
         if self.residual:
             out = out + u
         return out                                                           # (B, T, E, X, Y, Z)

@@ -1,0 +1,204 @@
+"""The speed-motivated layouts of TAF / E4A compute what the plain formulas compute.
+
+TAF writes its broadcast sum in (B, T, X, Y, Z, E) memory order (bit-identical values) and the
+E4A decoder runs its trilinear upsample and 3x3x3 conv channels-last on CPU (same function,
+different fp32 rounding).  The references below are the obvious formulas, written out here
+from the modules' own submodules with plain permutes and NCDHW tensors everywhere, independent
+of the code under test.  Checks: float64 agreement to ~1e-14 (outputs, input and parameter
+gradients, train and eval mode), fp32 accuracy against that float64 run no worse than the
+reference's own, and the whole cpu-smoke / cpu-demo models with the references patched in.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from occprophet.config import load_config
+from occprophet.data.batch import random_batch
+from occprophet.model import build_model
+from occprophet.model.e4a import E4A, padded_size
+from occprophet.model.layers import batch_norm_to_group_norm, fold_time
+from occprophet.model.taf import TriplingAttentionFusion
+
+ATOL = 1e-5
+CL = torch.channels_last_3d
+
+
+# --------------------------------------------------------------------------- references
+
+def reference_taf(m: TriplingAttentionFusion, u: torch.Tensor) -> torch.Tensor:
+    """Paper Eq. 1-4, plain permutes: out[b, t, :, x, y, z] = bev[x, y] + scene + height[z]."""
+    b, t, e, x, y, z = u.shape
+    frames = u.reshape(b * t, e, x, y, z)
+    scene = m.scene_proj(frames.mean(dim=(2, 3, 4), keepdim=True)).view(b, t, e)
+    scene = m.ta_scene(scene)                                                # (B, T, E)
+    bev = m.bev_block(frames.mean(dim=4).permute(0, 2, 3, 1))                # (BT, X, Y, E)
+    bev = m.ta_bev(bev.view(b, t, x, y, e).permute(0, 2, 3, 1, 4))          # (B, X, Y, T, E)
+    height = m.height_proj(frames.mean(dim=(2, 3))).view(b, t, e, z)
+    height = m.ta_height(height.permute(0, 3, 1, 2))                         # (B, Z, T, E)
+    out = (bev.permute(0, 3, 4, 1, 2)[..., None]                            # (B, T, E, X, Y, 1)
+           + scene[:, :, :, None, None, None]
+           + height.permute(0, 2, 3, 1)[:, :, :, None, None, :])            # (B, T, E, 1, 1, Z)
+    out = out.contiguous()
+    return out + u if m.residual else out
+
+
+def reference_e4a(m: E4A, feats: torch.Tensor) -> torch.Tensor:
+    """The U-Net of E4A, NCDHW throughout, each decoder ``Sequential(upsample, conv)`` called."""
+    x, b, t = fold_time(feats)
+    size = x.shape[-3:]
+    pad = [padded_size(s, m.divisor) - s for s in size]
+    x = m.in_proj(F.pad(x, (0, pad[2], 0, pad[1], 0, pad[0])))
+    skips = []
+    for down in m.encoder:
+        skips.append(x)
+        x = down(x)
+    for fusion, up, skip in zip(m.fusions, m.decoder, reversed(skips)):
+        x = reference_taf(fusion, x.reshape(b, t, *x.shape[1:]))
+        x = up(x.flatten(0, 1).contiguous()) + skip
+    x = x[..., :size[0], :size[1], :size[2]]
+    return x.reshape(b, t, *x.shape[1:])
+
+
+@contextlib.contextmanager
+def reference_forwards():
+    """Swap the reference formulas in for TAF and E4A (the whole model then runs on them)."""
+    saved = TriplingAttentionFusion.forward, E4A.forward
+    TriplingAttentionFusion.forward, E4A.forward = reference_taf, reference_e4a
+    try:
+        yield
+    finally:
+        TriplingAttentionFusion.forward, E4A.forward = saved
+
+
+def _run(module, forward, inputs, grad_out):
+    """Output, input grad and every parameter grad of one forward/backward of ``forward``."""
+    module.zero_grad(set_to_none=True)
+    x = inputs.detach().clone().requires_grad_()
+    out = forward(module, x)
+    out.backward(grad_out)
+    return {"output": out.detach(), "input grad": x.grad,
+            **{f"grad {n}": p.grad for n, p in module.named_parameters() if p.grad is not None}}
+
+
+def _errors(a: dict, b: dict) -> dict[str, float]:
+    """max |a - b| / max |b| per tensor (gradients are sums over volumes: scale-relative)."""
+    assert a.keys() == b.keys()
+    return {k: ((a[k].double() - b[k].double()).abs().max()
+                / b[k].double().abs().max().clamp_min(1e-30)).item() for k in a}
+
+
+def check_equivalent(module, new_forward, ref_forward, inputs, grad_out) -> None:
+    """Same function: in float64 the two forwards (and all gradients) agree to ~1e-14; in fp32
+    the new one is no less accurate than the reference, both measured against the float64 run.
+
+    (fp32-vs-fp32 alone would not do: a BatchNorm over B*T = 3 scene vectors or a GroupNorm of 4
+    values amplifies rounding, and the reference itself is then off by % in some gradients.)
+    """
+    m64 = copy.deepcopy(module).double()
+    truth = _run(m64, ref_forward, inputs.double(), grad_out.double())
+    new64 = _run(m64, new_forward, inputs.double(), grad_out.double())
+    for name, err in _errors(new64, truth).items():
+        assert err < 1e-10, f"float64 {name}: relative diff {err:.3g}"
+    new32 = _errors(_run(module, new_forward, inputs, grad_out), truth)
+    ref32 = _errors(_run(module, ref_forward, inputs, grad_out), truth)
+    for name in new32:
+        assert new32[name] <= max(2 * ref32[name], 1e-5), (
+            f"fp32 {name}: error {new32[name]:.3g} vs the reference's own {ref32[name]:.3g}")
+
+
+# --------------------------------------------------------------------------- TAF
+
+@pytest.mark.parametrize("shape", [(1, 3, 16, 8, 8, 2), (2, 3, 16, 6, 5, 3), (1, 9, 16, 4, 4, 1)])
+@pytest.mark.parametrize("residual", [False, True])
+def test_taf_matches_reference(shape, residual):
+    torch.manual_seed(0)
+    taf = TriplingAttentionFusion(shape[2], 2, timesteps=shape[1], window_size=4,
+                                  residual=residual).train()
+    u, g = torch.randn(shape), torch.randn(shape)
+    with torch.no_grad():   # same additions in the same order: bit-identical forward
+        assert torch.equal(taf(u), reference_taf(taf, u))
+    check_equivalent(taf, TriplingAttentionFusion.forward, reference_taf, u, g)
+
+
+def test_taf_output_memory_format_contract():
+    """Each frame is channels_last_3d and folding T into the batch is a view."""
+    taf = TriplingAttentionFusion(16, 2, timesteps=3, window_size=4)
+    for shape in [(1, 3, 16, 8, 8, 2), (2, 3, 16, 6, 5, 3), (1, 3, 16, 1, 1, 1)]:
+        out = taf(torch.randn(shape))
+        assert out.permute(0, 1, 3, 4, 5, 2).is_contiguous()                 # (B, T, X, Y, Z, E)
+        frames = out.flatten(0, 1)
+        assert frames.data_ptr() == out.data_ptr()                         # a view, no copy
+        assert frames.is_contiguous(memory_format=CL)
+
+
+# --------------------------------------------------------------------------- E4A
+
+@pytest.mark.parametrize("mode", ["train", "eval"])
+@pytest.mark.parametrize("norm", ["batch", "group"])
+@pytest.mark.parametrize("cin,t,grid,layers", [(5, 3, (16, 16, 4), 3), (8, 2, (7, 9, 3), 2),
+                                                (22, 3, (32, 32, 4), 3)])
+def test_e4a_matches_reference(mode, norm, cin, t, grid, layers):
+    torch.manual_seed(0)
+    e4a = E4A(cin, 8, timesteps=t, downsample_layers=layers, window_size=4, channels_per_head=4)
+    if norm == "group":
+        batch_norm_to_group_norm(e4a)
+    e4a.train(mode == "train")
+    x, g = torch.randn(1, t, cin, *grid), torch.randn(1, t, 8, *grid)
+    assert e4a(x).shape == (1, t, 8, *grid)
+    check_equivalent(e4a, E4A.forward, reference_e4a, x, g)
+
+
+# --------------------------------------------------------------------------- whole models
+
+def _model_and_motion(preset: str):
+    cfg = load_config(preset)
+    batch = random_batch(cfg, seed=3)
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    captured = {}
+    hook = model.voxel_net.register_forward_pre_hook(lambda m, args: captured.update(x=args[0]))
+    with torch.no_grad():
+        model.eval()(batch)
+    hook.remove()
+    return model, batch, captured["x"]
+
+
+@pytest.mark.parametrize("preset", ["cpu-smoke", "cpu-demo"])
+def test_model_matches_reference_formulas(preset):
+    model, batch, motion = _model_and_motion(preset)
+
+    # whole model, fp32, eval (running statistics: well conditioned) -> same outputs to 1e-5
+    with torch.no_grad():
+        out = model(batch)
+        with reference_forwards():
+            ref = model(batch)
+    assert out.keys() == ref.keys()
+    for key in out:
+        assert out[key].shape == ref[key].shape
+        tol = ATOL * max(1.0, ref[key].abs().max().item())
+        diff = (out[key] - ref[key]).abs().max().item()
+        assert diff <= tol, f"{preset} {key}: max |diff| {diff:.3g} > {tol:.3g}"
+
+    # voxel part in training mode on the model's own F_motion: float64, outputs and gradients
+    voxel = copy.deepcopy(model.voxel_net).double().train()
+    motion = motion.double()
+
+    def run(reference: bool):
+        voxel.zero_grad(set_to_none=True)
+        x = motion.clone().requires_grad_()
+        with reference_forwards() if reference else contextlib.nullcontext():
+            out = voxel(x)
+        loss = sum((v * torch.linspace(-1, 1, v.numel(), dtype=v.dtype).view_as(v)).sum()
+                   for v in out.values())
+        loss.backward()
+        return {**{k: v.detach() for k, v in out.items()}, "input grad": x.grad,
+                **{n: p.grad for n, p in voxel.named_parameters() if p.grad is not None}}
+
+    for name, err in _errors(run(False), run(True)).items():
+        assert err < 1e-10, f"{preset} voxel part (float64, train) {name}: relative diff {err:.3g}"
