@@ -7,7 +7,8 @@
 2. *generalise*: a short run on fresh sequences must beat the non-learned references on held-out
    sequences: all-free (0) and the static world built from the model's own present frame.
 
-Both run the real ``TrainRunner`` (the same steps Ray workers run) in-process, on one thread.
+Both run the real ``TrainRunner`` (the same steps Ray workers run) in-process, on both CI cores
+(nothing else runs beside a test).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ MEMORISE = {"data.train_sequences": 2, "data.val_sequences": 2, "train.max_steps
 
 @pytest.mark.slow
 def test_memorise_two_sequences():
+    torch.set_num_threads(2)
     cfg = load_config("cpu-smoke", MEMORISE)
     runner = TrainRunner(cfg)
     samples = [collate([runner.train_set[i]]) for i in range(len(runner.train_set))]
@@ -49,6 +51,7 @@ def test_memorise_two_sequences():
 
 @pytest.mark.slow
 def test_short_run_beats_the_baselines_on_held_out_sequences():
+    torch.set_num_threads(2)
     cfg = load_config("cpu-smoke", {"data.train_sequences": 400, "data.val_sequences": 40,
                                     "train.max_steps": 200, "train.figures": False,
                                     "data.num_workers": 0, "data.synthetic_density": 2.0,

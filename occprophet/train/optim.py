@@ -20,8 +20,10 @@ from ..config import TrainConfig
 
 
 def build_optimizer(model: torch.nn.Module, t: TrainConfig) -> torch.optim.AdamW:
+    # foreach: one batched update instead of a loop over ~200 parameters (torch picks it by
+    # itself only on CUDA; on CPU the loop was ~8 % of a cpu-demo step)
     return torch.optim.AdamW(model.parameter_groups(t.lr, t.backbone_lr_mult, t.weight_decay),
-                             lr=t.lr, weight_decay=t.weight_decay)
+                             lr=t.lr, weight_decay=t.weight_decay, foreach=True)
 
 
 def lr_factor(iteration: int, iters_per_epoch: int, total_iters: int, t: TrainConfig) -> float:
