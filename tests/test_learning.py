@@ -7,7 +7,8 @@
 2. *generalise*: a short run on fresh sequences must beat the non-learned references on held-out
    sequences: all-free (0) and the static world built from the model's own present frame.
 
-Both run the real ``TrainRunner`` (the same steps Ray workers run) in-process, on both CI cores
+Run them with ``python -m pytest -m learning`` (about 6 minutes on 2 cores; they are kept out of
+the default run, which must stay within CI's 20 minutes).  Both run the real ``TrainRunner`` (the same steps Ray workers run) in-process, on both CI cores
 (nothing else runs beside a test).
 """
 
@@ -27,7 +28,7 @@ MEMORISE = {"data.train_sequences": 2, "data.val_sequences": 2, "train.max_steps
             "train.figures": False, "data.num_workers": 0}
 
 
-@pytest.mark.slow
+@pytest.mark.learning
 def test_memorise_two_sequences():
     torch.set_num_threads(2)
     cfg = load_config("cpu-smoke", MEMORISE)
@@ -49,7 +50,7 @@ def test_memorise_two_sequences():
     assert scores["iou_c"] >= 50 and scores["iou_f_pooled"] >= 50, scores
 
 
-@pytest.mark.slow
+@pytest.mark.learning
 def test_short_run_beats_the_baselines_on_held_out_sequences():
     torch.set_num_threads(2)
     cfg = load_config("cpu-smoke", {"data.train_sequences": 400, "data.val_sequences": 40,
