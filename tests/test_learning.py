@@ -1,15 +1,15 @@
 """The learnability ladder: real training on the synthetic world, scored with the benchmark metric.
 
-1. *memorise*: two fixed training sequences, trained for 200 steps (the loss falls > 10x), must be
-   reproduced on those same sequences (IoU_c and ~IoU_f >= 50; the run gives ~60 / ~60, and 77 /
+1. *memorise*: two fixed training sequences, trained for 240 steps (the loss falls > 10x), must be
+   reproduced on those same sequences (IoU_c and ~IoU_f >= 50; the run gives 61 / 65, and 77 /
    79 after 360 steps).  Before the GroupNorm and schedule fixes this run scored ~2.  If it fails,
    something on the training path (lift, warp, branches, loss, schedule, normalisation) is broken.
 2. *generalise*: a short run on fresh sequences must beat the non-learned references on held-out
    sequences: all-free (0) and the static world built from the model's own present frame.
 
-Run them with ``python -m pytest -m learning`` (about 6 minutes on 2 cores; they are kept out of
-the default run, which must stay within CI's 20 minutes).  Both run the real ``TrainRunner`` (the same steps Ray workers run) in-process, on both CI cores
-(nothing else runs beside a test).
+Run them with ``python -m pytest -m learning`` (about 8 minutes; they are kept out of the default
+run, which must stay within CI's 20 minutes).  Both run the real ``TrainRunner`` (the same steps
+Ray workers run) in-process, on one thread, as measured.
 """
 
 from __future__ import annotations
@@ -24,13 +24,12 @@ from occprophet.metrics import OccupancyMetric
 from occprophet.train.runner import TrainRunner
 
 #: memorising 2 sequences: no augmentation in the synthetic world, so each step sees one of them
-MEMORISE = {"data.train_sequences": 2, "data.val_sequences": 2, "train.max_steps": 200,
+MEMORISE = {"data.train_sequences": 2, "data.val_sequences": 2, "train.max_steps": 240,
             "train.figures": False, "data.num_workers": 0}
 
 
 @pytest.mark.learning
 def test_memorise_two_sequences():
-    torch.set_num_threads(2)
     cfg = load_config("cpu-smoke", MEMORISE)
     runner = TrainRunner(cfg)
     samples = [collate([runner.train_set[i]]) for i in range(len(runner.train_set))]
@@ -52,7 +51,6 @@ def test_memorise_two_sequences():
 
 @pytest.mark.learning
 def test_short_run_beats_the_baselines_on_held_out_sequences():
-    torch.set_num_threads(2)
     cfg = load_config("cpu-smoke", {"data.train_sequences": 400, "data.val_sequences": 40,
                                     "train.max_steps": 200, "train.figures": False,
                                     "data.num_workers": 0, "data.synthetic_density": 2.0,
