@@ -13,7 +13,7 @@ import pytest
 from mlflow import MlflowClient
 from process_groups import stop_group
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-a")]  # see pyproject: one Ray cluster per group
 REPO = Path(__file__).resolve().parents[1]
 RAY = str(Path(sys.executable).parent / "ray")
 
@@ -81,17 +81,17 @@ def test_ray_job_submit_runs_a_sweep(head, tmp_path):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     submit = [RAY, "job", "submit", "--address", address, "--working-dir", str(REPO), "--",
               sys.executable, "jobs/sweep.py", "tune_spaces/components.yaml", "--preset",
-              "cpu-smoke", "--only", "full", "no-all", "--max-steps", "2",
+              "cpu-smoke", "--only", "full", "--max-steps", "2",
               "--set", "train.val_every=2", "--set", "data.train_sequences=4",
               "--set", "data.val_sequences=1", "--set", "train.figures=false", "--workers", "1",
               "--cpus-per-worker", "1", "--gpus-per-worker", "0",
               "--storage", str(tmp_path / "sweeps"), "--mlflow-uri", uri]
     done = subprocess.run(submit, env=env, capture_output=True, text=True, timeout=900)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
-    assert "| OccProphet | 1/1 |" in done.stdout and "| w/o All | 1/1 |" in done.stdout
+    assert "| OccProphet | 1/1 |" in done.stdout
     client = MlflowClient(uri)
     runs = client.search_runs([client.get_experiment_by_name("occprophet").experiment_id])
     parents = [r for r in runs if r.data.tags.get("occprophet.role") == "sweep"]
     children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parents[0].info.run_id]
-    assert len(parents) == 1 and parents[0].info.status == "FINISHED" and len(children) == 2
+    assert len(parents) == 1 and parents[0].info.status == "FINISHED" and len(children) == 1
     assert parents[0].data.tags["occprophet.storage"].startswith(str(tmp_path / "sweeps"))

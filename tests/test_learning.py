@@ -1,15 +1,16 @@
 """The learnability ladder: real training on the synthetic world, scored with the benchmark metric.
 
 1. *memorise*: two fixed training sequences, trained for 240 steps (the loss falls > 10x), must be
-   reproduced on those same sequences (IoU_c and ~IoU_f >= 50; the run gives 61 / 65, and 77 /
-   79 after 360 steps).  Before the GroupNorm and schedule fixes this run scored ~2.  If it fails,
-   something on the training path (lift, warp, branches, loss, schedule, normalisation) is broken.
+   reproduced on those same sequences: IoU_c >= 80 and ~IoU_f >= 60.  The class weight anneals
+   20 -> 3 (``loss.class_weight_final``): with the weight kept at 20 the same run stops at 61 / 65,
+   because "occupied" then wins wherever p > 1/21 and every boundary voxel is painted.  Before
+   the GroupNorm and schedule fixes this run scored ~2.  If it fails, something on the training
+   path (lift, warp, branches, loss, schedule, normalisation) is broken.
 2. *generalise*: a short run on fresh sequences must beat the non-learned references on held-out
    sequences: all-free (0) and the static world built from the model's own present frame.
 
-Run them with ``python -m pytest -m learning`` (about 8 minutes; they are kept out of the default
-run, which must stay within CI's 20 minutes).  Both run the real ``TrainRunner`` (the same steps
-Ray workers run) in-process, on one thread, as measured.
+They are part of the default run (CI); ``python -m pytest -m learning`` runs only them.  Both run
+the real ``TrainRunner`` (the same steps Ray workers run) in-process, on one thread, as measured.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from occprophet.train.runner import TrainRunner
 
 #: memorising 2 sequences: no augmentation in the synthetic world, so each step sees one of them
 MEMORISE = {"data.train_sequences": 2, "data.val_sequences": 2, "train.max_steps": 240,
-            "train.figures": False, "data.num_workers": 0}
+            "loss.class_weight_final": 3.0, "train.figures": False, "data.num_workers": 0}
 
 
 @pytest.mark.learning
@@ -46,7 +47,7 @@ def test_memorise_two_sequences():
     scores = gmo_scores(metric)
     print(f"memorise: loss_occupancy {first:.4f} -> {last:.4f}, {scores}")
     assert last < 0.1 * first
-    assert scores["iou_c"] >= 50 and scores["iou_f_pooled"] >= 50, scores
+    assert scores["iou_c"] >= 80 and scores["iou_f_pooled"] >= 60, scores
 
 
 @pytest.mark.learning

@@ -27,7 +27,7 @@ from occprophet.cli import main
 from occprophet.mlflow_server import BackendStoreError, check_backend_store, wait_healthy
 from occprophet.tracking import TrackingError, check_tracking
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-b")]  # see pyproject: one Ray cluster per group
 REPO = Path(__file__).resolve().parents[1]
 OCCPROPHET = [sys.executable, "-m", "occprophet.cli"]
 SCORE = "val/iou_f_pooled/gmo"
@@ -259,8 +259,8 @@ def test_sweep_logs_parent_and_child_runs(server, tmp_path):
         pytest.skip("`occprophet sweep` is not available yet: " + help_.stderr.strip()[-300:])
     done = _run(
         ["sweep", str(REPO / "tune_spaces" / "representation.yaml"), *TINY,
-         "--only", "bev", "e4a", "--max-steps", "2", "--set", "train.val_every=2",
-         "--workers", "1", "--cpus-per-worker", "1", "--gpus-per-worker", "0", "--max-concurrent", "2",
+         "--only", "e4a", "--max-steps", "2", "--set", "train.val_every=2",
+         "--workers", "1", "--cpus-per-worker", "1", "--gpus-per-worker", "0",
          "--name", "team-sweep",
          "--storage", str(tmp_path / "sweeps"), "--mlflow-uri", url], tmp_path, timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
@@ -270,8 +270,8 @@ def test_sweep_logs_parent_and_child_runs(server, tmp_path):
     assert len(parents) == 1 and parents[0].info.status == "FINISHED"
     parent = parents[0].info.run_id
     children = client.search_runs([exp.experiment_id], f"tags.`mlflow.parentRunId` = '{parent}'")
-    assert len(children) == 2
-    assert {c.data.params["model.representation"] for c in children} == {"bev", "e4a"}
+    assert len(children) == 1  # one trial: several at once are covered on sqlite (test_sweep)
+    assert children[0].data.params["model.representation"] == "e4a"
     for child in children:
         assert child.info.status == "FINISHED" and SCORE in child.data.metrics
 

@@ -7,7 +7,8 @@ import torch
 from occprophet.config import load_config
 from occprophet.data.batch import random_batch
 from occprophet.model import COMPONENT_VARIANTS, build_model
-from occprophet.train.optim import build_optimizer, build_scheduler, lr_factor
+from occprophet.model.losses import occupancy_loss
+from occprophet.train.optim import build_optimizer, build_scheduler, class_weight_at, lr_factor
 
 VARIANTS = (
     [pytest.param(dict(overrides), id=f"components-{name}")
@@ -121,3 +122,23 @@ def test_bf16_autocast_on_image_side_keeps_voxel_part_fp32():
     batch = random_batch(cfg, batch_size=1)
     model, out, losses = _step(cfg, batch)
     assert out["occupancy"].dtype == torch.float32 and torch.isfinite(losses["loss"])
+
+
+def test_class_weight_anneals_over_the_run_and_changes_the_loss():
+    loss = load_config("cpu-smoke", {"loss.class_weight": 20.0, "loss.class_weight_final": 4.0}).loss
+    assert class_weight_at(0, 200, loss) == pytest.approx(20.0)
+    assert class_weight_at(100, 200, loss) == pytest.approx(12.0)   # the cosine's midpoint
+    assert class_weight_at(200, 200, loss) == pytest.approx(4.0)
+    assert class_weight_at(400, 200, loss) == pytest.approx(4.0)    # past the end: stays
+    assert class_weight_at(5, 200, loss.model_copy(update={"class_weight_final": None})) is None
+    cfg = load_config("cpu-smoke")
+    batch = random_batch(cfg, seed=3)
+    torch.manual_seed(0)
+    model = build_model(cfg)
+    out = model(batch)
+    configured = float(model.loss(out, batch)["loss_occupancy"])
+    assert float(model.loss(out, batch, cfg.loss.class_weight)["loss_occupancy"]) == pytest.approx(configured)
+    slots = out["occupancy"].shape[1]
+    direct = cfg.loss.occupancy_weight * occupancy_loss(out["occupancy"], batch["occupancy"][:, -slots:], 2.0)
+    assert float(model.loss(out, batch, 2.0)["loss_occupancy"]) == pytest.approx(float(direct))
+    assert float(direct) != pytest.approx(configured)

@@ -21,7 +21,7 @@ import pytest
 from mlflow import MlflowClient
 from process_groups import stop_group
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-b")]  # see pyproject: one Ray cluster per group
 RAY = str(Path(sys.executable).parent / "ray")
 WORKER_NODES = ("a", "b", "c")  # custom resource node_<name> tells them apart
 MAX_STEPS = 6

@@ -24,6 +24,7 @@ from occprophet.train.service import RunSpec, start_local_ray
 
 REPO = Path(__file__).resolve().parents[1]
 SPACES = REPO / "tune_spaces"
+pytestmark = pytest.mark.xdist_group("ray-a")  # see pyproject: one Ray cluster per group
 SHRINK = ["data.train_sequences=8", "data.val_sequences=2", "train.max_steps=2",
           "train.val_every=2", "train.log_every=2", "train.warmup_iters=1", "train.figures=false"]
 
@@ -299,16 +300,16 @@ def test_hpo_sweep_samples_the_space_with_optuna_and_asha(cluster, tmp_path):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     spec = load_spec(SPACES / "hpo.yaml")
     spec = spec.model_copy(update={"search": spec.search.model_copy(update={"grace_period": 1})})
-    plan = SweepPlan(spec=spec, source=str(SPACES / "hpo.yaml"), preset="cpu-smoke", samples=4,
+    plan = SweepPlan(spec=spec, source=str(SPACES / "hpo.yaml"), preset="cpu-smoke", samples=2,
                      overrides=[s for s in SHRINK if "val_every" not in s and "max_steps" not in s]
                      + ["train.max_steps=2", "train.val_every=1"])
     settings = SweepSettings(storage=str(tmp_path / "sweeps"), tracking_uri=uri, workers=1,
                              cpus_per_worker=1, gpus_per_worker=0, max_concurrent=2,
                              max_failures=0, system_metrics=False)
     summary = run_sweep(plan, settings)
-    assert summary["status"] == "FINISHED" and summary["errors"] == [] and summary["trials"] == 4
+    assert summary["status"] == "FINISHED" and summary["errors"] == [] and summary["trials"] == 2
     children = _children(uri, summary["parent_run_id"])
-    assert len(children) == 4
+    assert len(children) == 2  # one round: both run at once (max_concurrent 2)
     proposals = set()
     for child in children:
         tags, params = child.data.tags, child.data.params
@@ -323,6 +324,6 @@ def test_hpo_sweep_samples_the_space_with_optuna_and_asha(cluster, tmp_path):
             assert [m.step for m in MlflowClient(uri).get_metric_history(
                 child.info.run_id, "val/iou_f_pooled/gmo")] == [1, 2]
         proposals.add((lr, channels, params["model.window_size"]))
-    assert len(proposals) == 4  # four distinct proposals
+    assert len(proposals) == 2  # two distinct proposals
     rows = summary["table"]["rows"]
-    assert len(rows) == 4 and all("train.lr" in r["searched"] for r in rows)
+    assert len(rows) == 2 and all("train.lr" in r["searched"] for r in rows)

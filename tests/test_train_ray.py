@@ -16,7 +16,7 @@ from mlflow import MlflowClient
 from occprophet.config import load_config
 from occprophet.train.service import RunSpec, run_training, start_local_ray
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-b")]  # see pyproject: one Ray cluster per group
 
 OVERRIDES = {"data.train_sequences": 12, "data.val_sequences": 2, "train.max_steps": 6,
              "train.val_every": 2, "train.log_every": 2, "train.warmup_iters": 2}

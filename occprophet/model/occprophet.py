@@ -16,6 +16,7 @@ Use :func:`build_model` (one public builder); variants are config fields, not su
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 
 import torch
 from torch import nn
@@ -120,8 +121,13 @@ class OccupancyForecaster(nn.Module):
             outputs["depth"] = depth                                    # (B, T, N, D, h, w)
         return outputs
 
-    def loss(self, outputs: dict[str, torch.Tensor], batch: dict) -> dict[str, torch.Tensor]:
-        return total_loss(outputs, batch, self.loss_weights, self.depth_bins)
+    def loss(self, outputs: dict[str, torch.Tensor], batch: dict,
+             class_weight: float | None = None) -> dict[str, torch.Tensor]:
+        """The training loss; ``class_weight`` overrides the configured one (its annealing)."""
+        weights = self.loss_weights
+        if class_weight is not None:
+            weights = dataclasses.replace(weights, class_weight=class_weight)
+        return total_loss(outputs, batch, weights, self.depth_bins)
 
     def _image_autocast(self, like: torch.Tensor):
         if self.image_autocast is None or like.device.type == "meta":

@@ -16,7 +16,7 @@ import math
 
 import torch
 
-from ..config import TrainConfig
+from ..config import LossConfig, TrainConfig
 
 
 def build_optimizer(model: torch.nn.Module, t: TrainConfig) -> torch.optim.AdamW:
@@ -44,3 +44,13 @@ def build_scheduler(optimizer: torch.optim.Optimizer, iters_per_epoch: int, tota
                     t: TrainConfig) -> torch.optim.lr_scheduler.LambdaLR:
     return torch.optim.lr_scheduler.LambdaLR(
         optimizer, lambda it: lr_factor(it, iters_per_epoch, total_iters, t))
+
+
+def class_weight_at(iteration: int, total_iters: int, loss: LossConfig) -> float | None:
+    """The occupied-class weight at an iteration: a per-step cosine from ``class_weight`` to
+    ``class_weight_final`` over the run; None (the configured constant) when not annealed."""
+    if loss.class_weight_final is None:
+        return None
+    progress = min(iteration / max(total_iters, 1), 1.0)
+    start, end = loss.class_weight, loss.class_weight_final
+    return end + 0.5 * (start - end) * (1 + math.cos(math.pi * progress))

@@ -28,7 +28,7 @@ from ..data.batch import to_device
 from ..data.sampler import ShardedEpochSampler
 from ..metrics import OccupancyMetric
 from ..model import build_model
-from .optim import build_optimizer, build_scheduler
+from .optim import build_optimizer, build_scheduler, class_weight_at
 
 CHECKPOINT_FORMAT = 1
 STATE_FILE, WEIGHTS_FILE, META_FILE = "state.pt", "weights.pt", "meta.json"
@@ -159,7 +159,8 @@ class TrainRunner:
         self.net.train()
         batch = to_device(batch, self.device)
         self.optimizer.zero_grad(set_to_none=True)
-        losses = self.model.loss(self.net(batch), batch)
+        class_weight = class_weight_at(self.state.step, self.total_steps, self.cfg.loss)
+        losses = self.model.loss(self.net(batch), batch, class_weight)
         self.scaler.scale(losses["loss"]).backward()
         self.scaler.unscale_(self.optimizer)
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip)
@@ -173,6 +174,8 @@ class TrainRunner:
         stats = {k: float(v.detach()) for k, v in losses.items()}
         stats["grad_norm"] = float(grad_norm)
         stats["lr"] = self.optimizer.param_groups[-1]["lr"]
+        if class_weight is not None:
+            stats["class_weight"] = class_weight
         if not math.isfinite(stats["loss"]):
             raise FloatingPointError(f"loss is {stats['loss']} at step {self.state.step}")
         return stats
@@ -194,7 +197,8 @@ class TrainRunner:
         for batch in self._loader(self.val_set, sampler, 1):
             batch = to_device(batch, self.device)
             out = self.model(batch)  # the bare model: no DDP hooks needed without backward
-            losses = self.model.loss(out, batch)
+            losses = self.model.loss(out, batch, class_weight_at(
+                self.state.step, self.total_steps, self.cfg.loss))
             loss_sum += torch.tensor([float(losses["loss"]), float(losses["loss_occupancy"]), 1.0],
                                      dtype=torch.float64)
             metric.update_logits(out["occupancy"], batch["occupancy"])
