@@ -1,8 +1,9 @@
 """The learnability ladder: real training on the synthetic world, scored with the benchmark metric.
 
-1. *memorise*: two fixed training sequences, trained for 240 steps (the loss falls > 10x), must be
-   reproduced on those same sequences: IoU_c >= 80 and ~IoU_f >= 60.  The class weight anneals
-   20 -> 3 (``loss.class_weight_final``): with the weight kept at 20 the same run stops at 61 / 65,
+1. *memorise*: two fixed training sequences, trained for 280 steps (the loss falls > 10x), must be
+   reproduced on those same sequences: IoU_c >= 80 and ~IoU_f >= 60 (measured 88.8 / 86.5; 83.0 /
+   83.4 after 240 steps).  The class weight anneals 20 -> 3 (``loss.class_weight_final``): with
+   the weight kept at 20 a 240-step run stops at 61 / 65,
    because "occupied" then wins wherever p > 1/21 and every boundary voxel is painted.  Before
    the GroupNorm and schedule fixes this run scored ~2.  If it fails, something on the training
    path (lift, warp, branches, loss, schedule, normalisation) is broken.
@@ -25,7 +26,7 @@ from occprophet.metrics import OccupancyMetric
 from occprophet.train.runner import TrainRunner
 
 #: memorising 2 sequences: no augmentation in the synthetic world, so each step sees one of them
-MEMORISE = {"data.train_sequences": 2, "data.val_sequences": 2, "train.max_steps": 240,
+MEMORISE = {"data.train_sequences": 2, "data.val_sequences": 2, "train.max_steps": 280,
             "loss.class_weight_final": 3.0, "train.figures": False, "data.num_workers": 0}
 
 
