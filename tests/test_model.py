@@ -136,9 +136,9 @@ def test_class_weight_anneals_over_the_run_and_changes_the_loss():
     torch.manual_seed(0)
     model = build_model(cfg)
     out = model(batch)
-    configured = float(model.loss(out, batch)["loss_occupancy"])
-    assert float(model.loss(out, batch, cfg.loss.class_weight)["loss_occupancy"]) == pytest.approx(configured)
+    configured = model.loss(out, batch)["loss_occupancy"].item()
+    assert model.loss(out, batch, cfg.loss.class_weight)["loss_occupancy"].item() == pytest.approx(configured)
     slots = out["occupancy"].shape[1]
     direct = cfg.loss.occupancy_weight * occupancy_loss(out["occupancy"], batch["occupancy"][:, -slots:], 2.0)
-    assert float(model.loss(out, batch, 2.0)["loss_occupancy"]) == pytest.approx(float(direct))
-    assert float(direct) != pytest.approx(configured)
+    assert model.loss(out, batch, 2.0)["loss_occupancy"].item() == pytest.approx(direct.item())
+    assert direct.item() != pytest.approx(configured)
