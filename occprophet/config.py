@@ -101,7 +101,7 @@ class LossConfig(_Strict):
     # anneal the occupied-class weight from ``class_weight`` to this over the run (the lr's cosine
     # progress); None = constant.  A high start escapes the all-free minimum of short runs, a low
     # end stops the weight from trading precision for recall (argmax picks "occupied" above
-    # p = 1 / (1 + weight)): 20 -> 5 on the CPU presets
+    # p = 1 / (1 + weight)): cpu-demo anneals 20 -> 10
     class_weight_final: float | None = Field(None, gt=0)
     # BEVDepth-style depth supervision of the lift's depth bins from the batch's sparse ``depth``
     # targets (BCE vs one-hot, BEVDepth uses 3.0); 0 = off, as the official OccProphet recipe

@@ -26,6 +26,11 @@ def build_optimizer(model: torch.nn.Module, t: TrainConfig) -> torch.optim.AdamW
                              lr=t.lr, weight_decay=t.weight_decay, foreach=True)
 
 
+def cosine_between(start: float, end: float, progress: float) -> float:
+    """Half a cosine from ``start`` (progress 0) to ``end`` (progress 1)."""
+    return end + 0.5 * (start - end) * (1 + math.cos(math.pi * progress))
+
+
 def lr_factor(iteration: int, iters_per_epoch: int, total_iters: int, t: TrainConfig) -> float:
     """Multiplier of each group's base lr at a (0-based) iteration of a ``total_iters`` run."""
     iters_per_epoch, total_iters = max(iters_per_epoch, 1), max(total_iters, 1)
@@ -33,7 +38,7 @@ def lr_factor(iteration: int, iters_per_epoch: int, total_iters: int, t: TrainCo
         progress = min(iteration / total_iters, 1.0)
     else:  # official: constant within an epoch
         progress = min((iteration // iters_per_epoch) * iters_per_epoch / total_iters, 1.0)
-    cosine = t.min_lr_ratio + 0.5 * (1 - t.min_lr_ratio) * (1 + math.cos(math.pi * progress))
+    cosine = cosine_between(1.0, t.min_lr_ratio, progress)
     if iteration < t.warmup_iters:
         warm = 1 - (1 - iteration / t.warmup_iters) * (1 - t.warmup_ratio)
         return cosine * warm
@@ -52,5 +57,4 @@ def class_weight_at(iteration: int, total_iters: int, loss: LossConfig) -> float
     if loss.class_weight_final is None:
         return None
     progress = min(iteration / max(total_iters, 1), 1.0)
-    start, end = loss.class_weight, loss.class_weight_final
-    return end + 0.5 * (start - end) * (1 + math.cos(math.pi * progress))
+    return cosine_between(loss.class_weight, loss.class_weight_final, progress)

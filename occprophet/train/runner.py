@@ -194,11 +194,11 @@ class TrainRunner:
         metric = OccupancyMetric.from_config(self.cfg)
         loss_sum = torch.zeros(3, dtype=torch.float64)
         example = None
+        class_weight = class_weight_at(self.state.step, self.total_steps, self.cfg.loss)
         for batch in self._loader(self.val_set, sampler, 1):
             batch = to_device(batch, self.device)
             out = self.model(batch)  # the bare model: no DDP hooks needed without backward
-            losses = self.model.loss(out, batch, class_weight_at(
-                self.state.step, self.total_steps, self.cfg.loss))
+            losses = self.model.loss(out, batch, class_weight)
             loss_sum += torch.tensor([float(losses["loss"]), float(losses["loss_occupancy"]), 1.0],
                                      dtype=torch.float64)
             metric.update_logits(out["occupancy"], batch["occupancy"])
