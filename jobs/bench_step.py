@@ -100,8 +100,8 @@ class Variant:
                                       *self.cfg.grid.feature_shape, generator=gen)
             params = [p for p in self.module.parameters() if p.requires_grad]
         self.model = model
-        self.optimizer = torch.optim.AdamW(params, lr=self.cfg.train.lr,
-                                           weight_decay=self.cfg.train.weight_decay)
+        self.optimizer = torch.optim.AdamW(params, lr=self.cfg.train.lr,  # as the trainer's
+                                           weight_decay=self.cfg.train.weight_decay, fused=True)
         self.times: list[float] = []
 
     def loss(self) -> torch.Tensor:

@@ -135,7 +135,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from mlflow import MlflowClient
 
     from .evaluate import baseline_lines, compare_with_baselines, format_comparison, save_summary
-    from .profiling import profile
+    from .profiling import cached_profile
     from .train.runner import SCORE_METRIC, load_model
     from .train.service import format_summary, run_training
     from .viz import curve_figure, save_figure
@@ -147,7 +147,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                                       ["model.forecaster=linear"]), ("ocfnet-nuscenes", [])]
     print(f"{'config':48s} {'params M':>9s} {'paper':>6s} {'MACs G':>8s} {'paper':>6s}")
     for label, sets in rows:
-        r = profile(load_config(label.split()[0], sets))
+        r = cached_profile(load_config(label.split()[0], sets))
         p_params, p_macs = PAPER_COMPLEXITY[label]
         print(f"{label:48s} {r['params_m']:9.1f} {p_params:6.0f} {r['macs_g']:8.0f} {p_macs:6.0f}")
 
@@ -304,12 +304,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
 
 def _sweep_complexity(plan) -> str:
     """Params / MACs of every row at the sweep's preset (meta device), next to the paper's."""
-    from .profiling import profile
+    from .profiling import cached_profile
 
     lines = [f"{plan.spec.name} at {plan.preset or plan.spec.preset} (counted on the meta device)",
              f"{'variant':24s} {'params M':>9s} {'paper':>6s} {'MACs G':>9s} {'paper':>6s}"]
     for variant in plan.trial_variants:
-        report = profile(plan.trial_config(variant.name, plan.trial_seeds[0]))
+        report = cached_profile(plan.trial_config(variant.name, plan.trial_seeds[0]))
         paper = {k: f"{variant.paper[k]:.0f}" if k in variant.paper else "-"
                  for k in ("params_m", "macs_g")}
         lines.append(f"{variant.display:24s} {report['params_m']:9.3f} {paper['params_m']:>6s} "

@@ -137,6 +137,45 @@ def profile(cfg: Config) -> dict[str, Any]:
     }
 
 
+def cached_profile(cfg: Config) -> dict[str, Any]:
+    """``profile(cfg)``, memoised on disk: every training run logs it, and at small sizes it
+    costs as much as a few training steps (a sweep's seeds, resumed and repeated runs share it).
+
+    The key is everything the count depends on (model, grid, cameras, loss and precision, the
+    torch version and the source of this package), so a code or config change is a new entry.
+    Cache: ``$OCCPROPHET_CACHE_DIR`` or ``~/.cache/occprophet``; ``OCCPROPHET_CACHE_DIR=`` (empty)
+    turns it off.  An unwritable cache only costs the recount.
+    """
+    import hashlib
+    import json
+    import os
+    from pathlib import Path
+
+    root = os.environ.get("OCCPROPHET_CACHE_DIR", str(Path.home() / ".cache" / "occprophet"))
+    if not root:
+        return profile(cfg)
+    defining = cfg.model_dump(mode="json", include={"model", "grid", "cameras", "loss"})
+    defining["precision"] = cfg.train.precision
+    digest = hashlib.sha1(json.dumps(defining, sort_keys=True).encode())
+    digest.update(torch.__version__.encode())
+    package = Path(__file__).resolve().parent
+    for source in sorted(package.rglob("*.py")):
+        digest.update(source.read_bytes())
+    path = Path(root) / "profiles" / f"{digest.hexdigest()}.json"
+    try:
+        report = json.loads(path.read_text())
+    except (OSError, ValueError):
+        report = profile(cfg)
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(f"{path.name}.{os.getpid()}.tmp")
+            tmp.write_text(json.dumps(report))
+            os.replace(tmp, path)  # concurrent trials never read a half-written entry
+        except OSError:
+            pass
+    return {**report, "preset": cfg.preset}  # the preset name is a label, not part of the key
+
+
 # ------------------------------------------------------------------------------ measurement
 
 def _sync(device: torch.device) -> None:

@@ -254,9 +254,6 @@ def test_training_logs_over_http_into_postgres(server, postgres, tmp_path):
 
 def test_sweep_logs_parent_and_child_runs(server, tmp_path):
     url, _, _ = server
-    help_ = _run(["sweep", "--help"], tmp_path, timeout=120)
-    if help_.returncode != 0:
-        pytest.skip("`occprophet sweep` is not available yet: " + help_.stderr.strip()[-300:])
     done = _run(
         ["sweep", str(REPO / "tune_spaces" / "representation.yaml"), *TINY,
          "--only", "e4a", "--max-steps", "2", "--set", "train.val_every=2",

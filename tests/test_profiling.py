@@ -10,7 +10,7 @@ import torch
 from occprophet.config import load_config
 from occprophet.data.batch import random_batch
 from occprophet.model import build_model
-from occprophet.profiling import measure, profile
+from occprophet.profiling import cached_profile, measure, profile
 
 
 def _within(value, target, rel):
@@ -95,6 +95,22 @@ def test_stage_shapes_at_paper_size():
     assert shapes["occupancy_head"] == (1, 6, 2, 128, 128, 10)
     assert shapes["flow_head"] == (1, 6, 3, 128, 128, 10)
     assert tuple(out["occupancy"].shape) == (1, 6, 2, 128, 128, 10)
+
+
+def test_cached_profile_is_the_profile_and_keys_on_the_model(tmp_path, monkeypatch):
+    monkeypatch.setenv("OCCPROPHET_CACHE_DIR", str(tmp_path))
+    smoke = load_config("cpu-smoke")
+    first = cached_profile(smoke)
+    assert first == profile(smoke)
+    [entry] = (tmp_path / "profiles").glob("*.json")
+    assert cached_profile(load_config("cpu-smoke", ["train.max_steps=3", "data.train_sequences=4"])) \
+        == first and len(list((tmp_path / "profiles").glob("*.json"))) == 1  # same model: a hit
+    entry.write_text(json.dumps({**first, "params_m": -1.0}))  # a hit is read, not recounted
+    assert cached_profile(smoke)["params_m"] == -1.0
+    smaller = cached_profile(load_config("cpu-smoke", ["model.refiner=false"]))
+    assert smaller["params_m"] < first["params_m"] and len(list((tmp_path / "profiles").glob("*"))) == 2
+    monkeypatch.setenv("OCCPROPHET_CACHE_DIR", "")  # off
+    assert cached_profile(smoke) == first
 
 
 def test_measure_on_cpu_smoke():

@@ -14,6 +14,7 @@ import pytest
 import yaml
 from mlflow import MlflowClient
 
+from occprophet.cli import main
 from occprophet.config import load_config
 from occprophet.model.variants import COMPONENT_VARIANTS
 from occprophet.sweep import (SweepPlan, SweepSettings, SweepSpecError, build_table, load_spec,
@@ -95,18 +96,17 @@ def test_bad_specs_fail_naming_the_file_key_and_value(tmp_path, body, needle):
     assert str(path) in str(err.value) and needle in str(err.value)
 
 
-def test_sweep_cli_errors_are_one_line(tmp_path):
-    def run(*args):
-        return subprocess.run([sys.executable, "-m", "occprophet.cli", "sweep", *args],
-                              capture_output=True, text=True, cwd=tmp_path, timeout=120)
-
-    missing = run(str(tmp_path / "missing.yaml"))
+def test_sweep_cli_errors_are_one_line(tmp_path, capsys):
+    missing = subprocess.run([sys.executable, "-m", "occprophet.cli", "sweep", str(tmp_path / "missing.yaml")],
+                             capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert missing.returncode == 2 and "missing.yaml not found" in missing.stderr
-    only = run(str(SPACES / "components.yaml"), "--only", "full", "bogus", "--print-plan")
-    assert only.returncode == 2 and "--only bogus: no such variant" in only.stderr
-    plan = run(str(SPACES / "components.yaml"), "--preset", "cpu-smoke", "--print-plan")
-    rows = yaml.safe_load(plan.stdout)
-    assert plan.returncode == 0 and [r["variant"] for r in rows] == list(COMPONENT_VARIANTS)
+    assert len(missing.stderr.strip().splitlines()) == 1
+    # in process from here (a subprocess costs seconds of imports)
+    assert main(["sweep", str(SPACES / "components.yaml"), "--only", "full", "bogus", "--print-plan"]) == 2
+    assert "--only bogus: no such variant" in capsys.readouterr().err
+    assert main(["sweep", str(SPACES / "components.yaml"), "--preset", "cpu-smoke", "--print-plan"]) == 0
+    rows = yaml.safe_load(capsys.readouterr().out)
+    assert [r["variant"] for r in rows] == list(COMPONENT_VARIANTS)
     assert rows[4]["changes"] == {"model.observer": False, "model.forecaster": "linear",
                                   "model.refiner": False}
 

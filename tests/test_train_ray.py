@@ -14,7 +14,7 @@ import ray
 from mlflow import MlflowClient
 
 from occprophet.config import load_config
-from occprophet.train.service import RunSpec, run_training, start_local_ray
+from occprophet.train.service import RunSpec, run_training, start_local_ray, worker_env
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-b")]  # see pyproject: one Ray cluster per group
 
@@ -45,6 +45,15 @@ def reference(cluster, store):
     spec = RunSpec(name="reference", workers=2, storage=str(root / "ray"), tracking_uri=uri,
                    max_failures=0)
     return run_training(cfg, spec)
+
+
+def test_workers_of_the_embedded_cluster_inherit_the_environment(cluster):
+    """No runtime_env for a cluster this process started (Ray would spawn every worker through
+    its runtime-env setup): its processes inherited the Ray defaults, the preemption watcher off."""
+    assert worker_env(RunSpec(tracking_uri="sqlite:////tmp/x.db")) == {}
+    seen = ray.get(ray.remote(lambda: {k: os.environ.get(k) for k in (
+        "RAY_TRAIN_ENABLE_PRINT_PATCH", "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER")}).remote())
+    assert seen == {"RAY_TRAIN_ENABLE_PRINT_PATCH": "0", "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0"}
 
 
 def test_two_workers_train_and_log_everything_to_mlflow(reference, store):

@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from ..tracking import PARENT_TAG, RunTracker, check_tracking, find_runs, resolve_tracking_uri
 from ..train.service import (MOCK_GPU, RunSpec, build_trainer, format_resources, init_ray,
-                             worker_resources)
+                             worker_env, worker_resources)
 from .spec import SweepPlan, SweepSpecError
 
 ROLE_TAG = "occprophet.role"  # "sweep" on the parent run
@@ -67,6 +67,7 @@ class _Runtime(BaseModel):
     sweep_name: str
     run: RunSpec  # the template of every trial's Train run
     parent_run_id: str | None
+    worker_env: dict[str, Any]  # the training workers' runtime_env, decided on the driver
 
 
 # ------------------------------------------------------------------------------- trials
@@ -114,7 +115,8 @@ def run_trial(config: dict[str, Any], runtime: _Runtime) -> None:
     spec = runtime.run.model_copy(update={
         "name": name, "parent_run_id": runtime.parent_run_id,
         "tags": {**runtime.run.tags, **tags}})
-    trainer = build_trainer(cfg, spec, callbacks=[_validation_report_callback(plan.spec.metric)])
+    trainer = build_trainer(cfg, spec, callbacks=[_validation_report_callback(plan.spec.metric)],
+                            runtime_env=runtime.worker_env)
     result = trainer.fit()
     if result.error is not None:  # Train V2 usually raises; be explicit when it does not
         raise result.error
@@ -150,7 +152,9 @@ def _tune_config(plan: SweepPlan, max_concurrent: int, validations: int):
     return tune.TuneConfig(
         metric=spec.metric, mode=spec.mode, search_alg=search_alg, scheduler=scheduler,
         num_samples=plan.num_samples,
-        max_concurrent_trials=max_concurrent, reuse_actors=False,
+        max_concurrent_trials=max_concurrent,
+        # a finished trial's Tune actor runs the next one: no new process and imports per trial
+        reuse_actors=True,
         trial_name_creator=_trial_dir_name, trial_dirname_creator=_trial_dir_name)
 
 
@@ -242,7 +246,8 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
     tracker.log_config(spec)  # sweep.* params + the resolved spec as config.yaml
     tracker.client.log_text(tracker.run_id, Path(plan.source).read_text(), SPEC_ARTIFACT)
     tracker.client.log_dict(tracker.run_id, plan.model_dump(mode="json"), "plan.json")
-    runtime = _Runtime(plan=plan, sweep_name=name, run=run, parent_run_id=tracker.run_id)
+    runtime = _Runtime(plan=plan, sweep_name=name, run=run, parent_run_id=tracker.run_id,
+                       worker_env=worker_env(run))
     trainable = tune.with_resources(tune.with_parameters(run_trial, runtime=runtime),
                                     {"CPU": res.driver_cpus, "memory": res.driver_memory_mb * 2**20})
     first = plan.trial_config(plan.trial_variants[0].name if spec.is_grid else None,

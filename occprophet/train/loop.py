@@ -76,8 +76,8 @@ class WorkerLoop:
                            parent_run_id=self.spec.get("parent_run_id"))
         self.tracker.log_config(self.cfg)
         if self.resumed_from is None and self.spec.get("log_profile", True):
-            from ..profiling import profile
-            self.tracker.log_profile(profile(self.cfg))
+            from ..profiling import cached_profile
+            self.tracker.log_profile(cached_profile(self.cfg))
         if self.resumed_from is not None:
             self.tracker.set_tags({"occprophet.resumed_from_step": str(self.resumed_from)})
 

@@ -26,6 +26,10 @@ from ..tracking import _first_line, check_tracking, latest_run_by_name, resolve_
 RAY_ENV_DEFAULTS = {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_USAGE_STATS_ENABLED": "0",
                     "RAY_TRAIN_ENABLE_PRINT_PATCH": "0"}  # progress lines once, not twice
 
+#: and for a single-node Ray this process starts: no node of it is ever drained, so Ray Train's
+#: preemption watcher (one more actor per run, polling for node drains) has nothing to watch
+EMBEDDED_RAY_ENV_DEFAULTS = {**RAY_ENV_DEFAULTS, "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0"}
+
 #: the custom resource GPU requests become under ``mock_gpu`` (Ray's own Train benchmark does the
 #: same): the scheduling path of a GPU cluster runs on CPU machines, the workers train on CPU
 MOCK_GPU = "MOCK_GPU"
@@ -105,6 +109,8 @@ def start_local_ray(num_cpus: int, resources: dict[str, float] | None = None,
 
     import ray
 
+    for key, value in EMBEDDED_RAY_ENV_DEFAULTS.items():  # every process of the cluster inherits them
+        os.environ.setdefault(key, value)
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
@@ -112,7 +118,33 @@ def start_local_ray(num_cpus: int, resources: dict[str, float] | None = None,
     ray.init(address="local", num_cpus=num_cpus, resources=resources,
              object_store_memory=object_store_mb * 2**20, log_to_driver=log_to_driver,
              include_dashboard=True, dashboard_host="127.0.0.1", dashboard_port=port)
-    return ray.get_runtime_context().gcs_address
+    address = ray.get_runtime_context().gcs_address
+    _EMBEDDED_CLUSTERS.add(address)
+    return address
+
+
+#: GCS addresses of the Ray clusters this process started (their processes share its environment)
+_EMBEDDED_CLUSTERS: set[str] = set()
+
+
+def worker_env(spec: RunSpec) -> dict[str, Any]:
+    """The ``runtime_env`` of the training workers: the variables they must be given, if any.
+
+    Workers of a cluster this process started inherited its environment, RAY_ENV_DEFAULTS
+    included, so they need none: a ``runtime_env`` would make Ray spawn every worker through its
+    runtime-env setup instead of taking a pre-started one (measured: 2-3x the actor start time).
+    The tracking URI travels in the loop config either way; the variable is for the user's code.
+    Call it on the driver (a sweep's trials run in Ray workers, which do not know the cluster
+    was embedded; they get the driver's answer).
+    """
+    import ray
+
+    if ray.is_initialized() and ray.get_runtime_context().gcs_address in _EMBEDDED_CLUSTERS:
+        return {}
+    env = dict(RAY_ENV_DEFAULTS)
+    if spec.tracking_uri:
+        env["MLFLOW_TRACKING_URI"] = spec.tracking_uri  # explicit: never a per-worker default DB
+    return {"env_vars": env}
 
 
 def worker_resources(spec: RunSpec) -> dict[str, float]:
@@ -128,8 +160,12 @@ def format_resources(resources: dict[str, float]) -> str:
     return ", ".join(f"{v:g} {k}" for k, v in resources.items())
 
 
-def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None):
-    """The ``TorchTrainer`` for a run; sweeps build one per trial with Tune's report callback."""
+def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None,
+                  runtime_env: dict[str, Any] | None = None):
+    """The ``TorchTrainer`` for a run; sweeps build one per trial with Tune's report callback.
+
+    ``runtime_env``: the workers' (default: :func:`worker_env` computed here, on the driver).
+    """
     from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
 
@@ -138,9 +174,6 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None):
 
     name = spec.name or default_run_name(cfg)
     storage = str(Path(spec.storage).expanduser().resolve()) if "://" not in spec.storage else spec.storage
-    env = dict(RAY_ENV_DEFAULTS)
-    if spec.tracking_uri:
-        env["MLFLOW_TRACKING_URI"] = spec.tracking_uri  # explicit: never a per-worker default DB
     loop_config = {"cfg": cfg.model_dump(mode="json"),
                    "run": {**spec.model_dump(), "name": name, "storage": storage}}
     return TorchTrainer(
@@ -157,7 +190,7 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None):
                                                checkpoint_score_attribute=SCORE_METRIC,
                                                checkpoint_score_order="max"),
             callbacks=list(callbacks or []),
-            worker_runtime_env={"env_vars": env}),
+            worker_runtime_env=worker_env(spec) if runtime_env is None else runtime_env),
     )
 
 
