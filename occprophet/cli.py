@@ -2,7 +2,8 @@
 
 Verbs: ``presets``, ``config``, ``profile`` (params / MACs / FLOPs, measured latency and
 memory), ``train`` (Ray Train + MLflow), ``evaluate`` (model or baseline, metric JSON),
-``data synth|bench|show`` (the synthetic world), ``mlflow-ui`` (the dashboard on loopback),
+``data synth|bench|show`` (the synthetic world), ``data prepare`` (raw nuScenes / Lyft ->
+Cam4DOcc infos, labels and depth targets, on Ray), ``mlflow-ui`` (the dashboard on loopback),
 ``demo`` (the quickstart main job).
 """
 
@@ -433,6 +434,17 @@ def cmd_data(args: argparse.Namespace) -> int:
         from .data.export import export_synthetic
         out = export_synthetic(cfg, args.out, sequences=args.sequences, split=args.split)
         print(json.dumps(out, indent=2, default=str) if isinstance(out, dict) else out)
+    elif args.data_verb == "prepare":
+        from .data.prepare import PrepareOptions, prepare
+        options = PrepareOptions(root=args.root, out=args.out, version=args.version, dataset=args.dataset,
+                                 classes=args.classes, depth=args.depth, ragged=args.ragged,
+                                 address=args.address, workers=args.workers, splits_file=args.splits,
+                                 pace_s=args.pace_s)
+        manifest = prepare(cfg, options, log=_log)
+        if args.json:
+            print(json.dumps(manifest, sort_keys=True))
+        failed = sum(c["failed_scenes"] for c in manifest["splits"].values())
+        return 1 if failed else 0
     elif args.data_verb == "show":
         from .data.synthetic import SyntheticDataset, show
         dataset = SyntheticDataset(cfg, split=args.split, debug=True)
@@ -516,8 +528,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=cmd_evaluate)
 
-    p = sub.add_parser("data", help="the synthetic world: synth (write Cam4DOcc layout), bench, show")
+    p = sub.add_parser("data", help="prepare (raw nuScenes/Lyft -> Cam4DOcc data, on Ray); the synthetic "
+                       "world: synth (write Cam4DOcc layout), bench, show")
     data_sub = p.add_subparsers(dest="data_verb", required=True)
+    q = data_sub.add_parser("prepare", help="raw nuScenes / Lyft -> Cam4DOcc info pickles, labels (compact, "
+                            "--ragged) and --depth targets, one Ray task per scene; restartable")
+    _add_config_args(q, default="paper-nuscenes")  # the label grid and frame counts
+    q.add_argument("--root", required=True, help="raw dataset root (holds <version>/*.json, samples/ ...)")
+    q.add_argument("--out", default=None, help="output directory, local or shared (default: --root)")
+    q.add_argument("--version", default=None, help="table folder: v1.0-trainval (default), v1.0-mini, "
+                   "v1.0-test, ...; lyft: train_data (default)")
+    q.add_argument("--dataset", default="nuscenes", choices=["nuscenes", "lyft"])
+    q.add_argument("--classes", default="gmo", choices=["gmo", "mmo"],
+                   help="gmo: one movable class (Cam4DOcc V1.1); mmo: 8 classes (V1.2)")
+    q.add_argument("--depth", action="store_true", help="also per-camera sparse LiDAR depth targets")
+    q.add_argument("--ragged", action="store_true", help="also upstream's ragged segmentation/instance/flow files")
+    q.add_argument("--address", default=None, help="Ray cluster address (default: an embedded local Ray)")
+    q.add_argument("--workers", type=int, default=None, help="scene tasks in flight (default: all cluster CPUs)")
+    q.add_argument("--splits", default=None, metavar="FILE",
+                   help='JSON {"train": [scene names], "val": [...]} for versions without a built-in split')
+    q.add_argument("--pace-s", type=float, default=0.0, help=argparse.SUPPRESS)  # restart tests: sleep per window
+    q.add_argument("--json", action="store_true", help="print the manifest as one JSON line")
+    q.set_defaults(fn=cmd_data)
     for verb, text in (("synth", "write N sequences in the Cam4DOcc on-disk layout"),
                        ("bench", "sequences per second per worker"),
                        ("show", "pictures of sequences (cameras, labels over 7 frames, flow)")):

@@ -80,6 +80,7 @@ from torch.utils.data import Dataset
 
 from ..config import Config
 from .batch import collate, sequence_frames
+from .npz import save_npz
 from .transforms import augmentation_rng, draw_augmentation, normalise, resize_crop
 
 log = logging.getLogger(__name__)
@@ -319,10 +320,12 @@ def _unlinear(index: np.ndarray, shape: tuple[int, int, int]) -> np.ndarray:
 @dataclass
 class WindowLabels:
     """Sparse labels of one window: per frame ``seg`` (coords (N,3) int64, cls (N,) uint8) and
-    ``flow`` (coords (M,3) int64 on the feature grid, vectors (M,3) float32)."""
+    ``flow`` (coords (M,3) int64 on the feature grid, vectors (M,3) float32); optionally
+    ``instance``: per frame the (N,) per-window instance ids of the ``seg`` voxels, same order."""
 
     seg: list[tuple[np.ndarray, np.ndarray]] | None
     flow: list[tuple[np.ndarray, np.ndarray]]
+    instance: list[np.ndarray] | None = None
 
 
 def _seg_classes(values: np.ndarray, path: Path, frame: int) -> np.ndarray:
@@ -375,8 +378,7 @@ def write_ragged(path: Path, frames_rows: list[np.ndarray]) -> None:
     arr = np.empty(len(frames_rows), dtype=object)
     for i, rows in enumerate(frames_rows):
         arr[i] = rows
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, arr_0=arr)
+    save_npz(path, {"arr_0": arr}, compress=False, allow_pickle=True)  # deterministic, atomic
 
 
 def _delta_encode(coords: np.ndarray, shape) -> tuple[np.ndarray, np.ndarray]:
@@ -403,6 +405,7 @@ def write_compact(path: Path, labels: WindowLabels, label_shape, feature_shape) 
     seg_delta           uint32 (N,)  per frame: sorted linear voxel index ``(x*Y + y)*Z + z``,
                                      delta-encoded (first delta from 0)
     seg_class           uint8 (N,)   1 GMO, 255 ignore, in the same order
+    seg_instance        uint16 (N,)  optional: per-window instance ids, same order
     flow_counts         uint32 (S,)  valid flow voxels per frame
     flow_delta          uint32 (M,)  same encoding on the feature grid
     flow_vector         int8 or float32 (M, 3)  (fx, fy, fz); int8 when every value is an
@@ -413,12 +416,14 @@ def write_compact(path: Path, labels: WindowLabels, label_shape, feature_shape) 
     a fraction of a byte per voxel, against 32 bytes per voxel of the int64 ragged rows.
     """
     seg = labels.seg or []
-    seg_deltas, seg_cls, seg_counts = [], [], []
-    for coords, cls in seg:
+    seg_deltas, seg_cls, seg_counts, seg_inst = [], [], [], []
+    for f, (coords, cls) in enumerate(seg):
         d, order = _delta_encode(coords, label_shape)
         seg_deltas.append(d)
         seg_cls.append(cls[order].astype(np.uint8))
         seg_counts.append(len(d))
+        if labels.instance is not None:
+            seg_inst.append(np.asarray(labels.instance[f])[order].astype(np.uint16))
     flow_deltas, flow_vecs, flow_counts = [], [], []
     for coords, vec in labels.flow:
         d, order = _delta_encode(coords, feature_shape)
@@ -430,14 +435,15 @@ def write_compact(path: Path, labels: WindowLabels, label_shape, feature_shape) 
     if np.array_equal(as_int, vec) and (vec.size == 0 or (vec.min() >= -128 and vec.max() <= 127)):
         vec = as_int.astype(np.int8)
     cat = lambda xs, dt: np.concatenate(xs).astype(dt) if xs else np.zeros(0, dt)  # noqa: E731
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez_compressed(
-        path, version=np.int32(COMPACT_VERSION),
+    arrays = dict(
+        version=np.int32(COMPACT_VERSION),
         label_shape=np.asarray(label_shape, np.int32), feature_shape=np.asarray(feature_shape, np.int32),
         seg_counts=np.asarray(seg_counts, np.uint32), seg_delta=cat(seg_deltas, np.uint32),
         seg_class=cat(seg_cls, np.uint8), flow_counts=np.asarray(flow_counts, np.uint32),
         flow_delta=cat(flow_deltas, np.uint32), flow_vector=vec)
-    return path.stat().st_size
+    if labels.instance is not None:
+        arrays["seg_instance"] = cat(seg_inst, np.uint16)
+    return save_npz(path, arrays, compress=True)  # deterministic bytes, atomic
 
 
 def read_compact_labels(path: Path, frames: int, label_shape, feature_shape,
@@ -477,12 +483,16 @@ def read_compact_labels(path: Path, frames: int, label_shape, feature_shape,
             start += c
         return out
 
-    seg = None
+    seg = instance = None
     if need_seg:
-        seg = split(z["seg_counts"], z["seg_delta"], label_shape, "segmentation", [z["seg_class"]])
+        extra = [z["seg_class"]] + ([z["seg_instance"]] if "seg_instance" in z else [])
+        seg = split(z["seg_counts"], z["seg_delta"], label_shape, "segmentation", extra)
+        if "seg_instance" in z:
+            instance = [frame[2] for frame in seg]
+        seg = [frame[:2] for frame in seg]
     flow = split(z["flow_counts"], z["flow_delta"], feature_shape, "flow",
                  [z["flow_vector"].astype(np.float32).reshape(-1, 3)])
-    return WindowLabels(seg, flow)
+    return WindowLabels(seg, flow, instance)
 
 
 # ------------------------------------------------------------------------------ depth targets
