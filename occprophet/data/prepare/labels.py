@@ -125,20 +125,40 @@ def window_labels(tracks: list[Track], to_present: np.ndarray, frames: int, past
                 continue  # first drawn in the future: left out (free)
             drawn.add(track.token)
             fills.append((region, track))
-        for (lo, hi), track in fills:  # later tracks overwrite earlier ones
-            sl = tuple(slice(max(int(a), 0), min(int(b), n - 1) + 1) for a, b, n in zip(lo, hi, grid.shape))
+        slices = [_clipped(lo, hi, grid.shape) for (lo, hi), _ in fills]
+        for sl, (_, track) in zip(slices, fills):  # later tracks overwrite earlier ones
             inst_grid[sl] = track.instance_id
             sem_grid[sl] = track.semantic_id
-        linear = np.flatnonzero(inst_grid)
+        # the filled voxels, sorted (= C order): from the boxes, not a scan of the whole grid
+        linear = _sorted_unique(np.concatenate([_linear_indices(sl, grid.shape) for sl in slices])) \
+            if slices else np.zeros(0, np.int64)
         coords = np.stack(np.unravel_index(linear, grid.shape), 1).astype(np.int64)
         seg.append((coords, sem_grid.reshape(-1)[linear].copy()))
         instance.append(inst_grid.reshape(-1)[linear].astype(np.int64))
         coarse.append(mode_downsample(inst_grid, coords, grid))
-        for (lo, hi), _ in fills:  # clear only what was filled (cheaper than the whole grid)
-            sl = tuple(slice(max(int(a), 0), min(int(b), n - 1) + 1) for a, b, n in zip(lo, hi, grid.shape))
+        for sl in slices:  # clear only what was filled (cheaper than the whole grid)
             inst_grid[sl] = 0
             sem_grid[sl] = 0
     return Window(seg, instance, flow_rows(tracks, coarse, grid))
+
+
+def _clipped(lo: np.ndarray, hi: np.ndarray, shape) -> tuple[slice, slice, slice]:
+    """The inclusive index box [lo, hi] as slices clipped to the grid (upstream masks the same)."""
+    return tuple(slice(max(int(a), 0), min(int(b), n - 1) + 1) for a, b, n in zip(lo, hi, shape))
+
+
+def _linear_indices(sl: tuple[slice, slice, slice], shape) -> np.ndarray:
+    """C-order linear indices of the voxels of a box of slices."""
+    x, y, z = (np.arange(s.start, s.stop, dtype=np.int64) for s in sl)
+    return ((x[:, None, None] * shape[1] + y[None, :, None]) * shape[2] + z[None, None, :]).reshape(-1)
+
+
+def _sorted_unique(values: np.ndarray) -> np.ndarray:
+    """Sorted distinct values (sort + neighbour test: faster here than numpy 2's hashing unique)."""
+    values = np.sort(values)
+    keep = np.ones(len(values), bool)
+    keep[1:] = values[1:] != values[:-1]
+    return values[keep]
 
 
 def mode_downsample(inst_grid: np.ndarray, coords: np.ndarray, grid: LabelGrid) -> np.ndarray:
