@@ -57,6 +57,7 @@ class RawWriter:
     """Collect scenes, then :meth:`write` the tables (and optionally images and LiDAR files)."""
 
     def __init__(self, root: str | Path, version: str = "v1.0-mini"):
+        """Empty tables with the sensor rig (LIDAR_TOP + 6 cameras) already in."""
         self.root, self.version = Path(root), version
         self.t = {k: [] for k in ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor",
                                   "sample_annotation", "instance", "category", "visibility", "log")}
@@ -77,6 +78,7 @@ class RawWriter:
         self.time = 1_533_151_603_000_000
 
     def category(self, name: str) -> str:
+        """The token of a category, added on first use."""
         if name not in self.categories:
             self.categories[name] = tok("category", name)
             self.t["category"].append({"token": self.categories[name], "name": name, "description": ""})

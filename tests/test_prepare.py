@@ -321,6 +321,9 @@ def test_reader_round_trip(prepared):
     assert batch["occupancy"].shape == (2, 7) + SHAPE and batch["images"].shape[:3] == (2, 3, 6)
     assert np.array_equal(batch["occupancy"][0].numpy(), np.stack([_expected_window0(f) > 0 for f in range(7)]))
     assert batch["flow_valid"][0].sum() > 0 and "depth" in batch
+    ragged = Cam4DOccDataset(cfg, "train", limit=0, label_format="ragged")[0]  # upstream's files, same labels
+    for key in ("occupancy", "flow", "flow_valid"):
+        assert np.array_equal(ragged[key].numpy(), batch[key][0].numpy()), key
     val = Cam4DOccDataset(cfg, "val", limit=0)
     motion = val[0]["ego_motion"].numpy()  # the ego drives +2 m per frame: points move -2 m in x
     assert np.allclose(motion[0], [[1, 0, 0, -2], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], atol=1e-5)

@@ -57,6 +57,7 @@ class LabelGrid:
 
     @property
     def coarse_shape(self) -> tuple[int, int, int]:
+        """The flow grid (label grid / stride)."""
         return tuple(n // self.stride for n in self.shape)
 
 
@@ -202,9 +203,11 @@ def flow_rows(tracks: list[Track], coarse: list[np.ndarray], grid: LabelGrid) ->
     nothing = np.zeros((0, 3), np.int64)
 
     def voxels(f: int, instance_id: int) -> np.ndarray:
+        """Coarse voxels of an instance at frame f (empty when absent)."""
         return members[f].get(instance_id, nothing)
 
     def centre(points: np.ndarray) -> np.ndarray:
+        """Rounded centroid of voxel indices."""
         # upstream: float32 mean, then torch.round (half to even) == np.rint
         return np.rint(points.sum(0).astype(np.float32) / np.float32(len(points)))
 

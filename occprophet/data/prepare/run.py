@@ -33,7 +33,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from ... import __version__
-from ..cam4docc import build_windows, label_key, layout_of
+from ..cam4docc import build_windows, layout_of
 from .labels import LabelGrid
 from .scene import SceneJob, prepare_scene
 from .splits import SPLITS, scene_splits
@@ -278,10 +278,3 @@ def _manifest(options, version, cfg, plan, results, info_bytes, started, elapsed
         "windows_per_s": round(written / elapsed, 4) if elapsed > 0 else None,
     }
 
-
-def window_keys(info_pickle: str | os.PathLike, frames: int = 7, past: int = 3) -> list[str]:
-    """The label keys of every window of an info pickle (for checks and tools)."""
-    from ..cam4docc import load_infos
-
-    infos, _ = load_infos(info_pickle)
-    return [label_key(infos[w[past - 1]]) for w in build_windows(infos, frames)[0]]

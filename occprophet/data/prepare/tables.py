@@ -41,6 +41,7 @@ class Tables:
     """The tables of one nuScenes-format version directory, indexed by token."""
 
     def __init__(self, root: str | os.PathLike, version: str):
+        """Load ``<root>/<version>/*.json``; a missing required table names its path."""
         self.root = Path(root)
         self.version = version
         self.table_dir = self.root / version
@@ -53,6 +54,7 @@ class Tables:
         for name in OPTIONAL:
             self.rows[name] = self._load(name, required=False)
         self.by_token = {name: {r["token"]: r for r in rows} for name, rows in self.rows.items()}
+        self._matrices: dict[str, np.ndarray] = {}  # 4x4 of an ego_pose / calibrated_sensor token
         self._index()
 
     def _load(self, name: str, required: bool) -> list[dict]:
@@ -141,6 +143,13 @@ class Tables:
         pose = self.get("ego_pose", self.field(sd, "ego_pose_token", "sample_data"), where)
         return cs, pose
 
+    def _matrix(self, record: dict) -> np.ndarray:
+        """4x4 of a pose record (rotation, translation), cached by token (many sensors share one)."""
+        m = self._matrices.get(record["token"])
+        if m is None:
+            m = self._matrices[record["token"]] = rigid(record["rotation"], record["translation"])
+        return m
+
     def info(self, sample: dict) -> dict:
         """The OpenOccupancy / mmdet3d info dict of a key frame (fields of reference §1.2)."""
         data = self.key_data.get(sample["token"], {})
@@ -149,7 +158,7 @@ class Tables:
             raise PrepareDataError(f"{self.table_dir / 'sample_data.json'}: sample {sample['token']!r} has "
                                    f"no key-frame {LIDAR_CHANNEL} sample_data")
         cs, pose = self._pose(lidar)
-        to_global = rigid(pose["rotation"], pose["translation"]) @ rigid(cs["rotation"], cs["translation"])
+        to_lidar = _rigid_inverse(self._matrix(pose) @ self._matrix(cs))  # global -> key-frame LiDAR
         info = {
             "token": sample["token"],
             "timestamp": int(self.field(sample, "timestamp", "sample")),
@@ -164,12 +173,12 @@ class Tables:
             "ego2global_rotation": list(pose["rotation"]),
             "can_bus": np.zeros(CAN_BUS_ZEROS),
             "lidarseg": self._lidarseg(lidar["token"]),
-            "sweeps": self._sweeps(lidar, to_global),
+            "sweeps": self._sweeps(lidar, to_lidar),
             "cams": {},
         }
         for channel in sorted(set(data) & self.camera_channels):
             sd = data[channel]
-            cam = self._sensor_entry(sd, to_global)
+            cam = self._sensor_entry(sd, to_lidar)
             cs_cam = self._pose(sd)[0]
             cam["cam_intrinsic"] = np.asarray(self.field(cs_cam, "camera_intrinsic", "calibrated_sensor"),
                                               np.float64)
@@ -189,11 +198,10 @@ class Tables:
         record = self.by_token["lidarseg"].get(lidar_token)
         return None if record is None else f"{self.root}/{record['filename']}"
 
-    def _sensor_entry(self, sd: dict, lidar_to_global: np.ndarray) -> dict:
+    def _sensor_entry(self, sd: dict, global_to_lidar: np.ndarray) -> dict:
         """mmdet3d ``obtain_sensor2top``: the sensor's poses and its sensor -> key-frame-LiDAR transform."""
         cs, pose = self._pose(sd)
-        sensor_to_global = rigid(pose["rotation"], pose["translation"]) @ rigid(cs["rotation"], cs["translation"])
-        to_lidar = np.linalg.inv(lidar_to_global) @ sensor_to_global
+        to_lidar = global_to_lidar @ self._matrix(pose) @ self._matrix(cs)
         return {
             "data_path": self._path(sd), "type": self.sensor_of(sd)["channel"], "sample_data_token": sd["token"],
             "timestamp": int(sd.get("timestamp", 0)),
@@ -202,14 +210,14 @@ class Tables:
             "sensor2lidar_rotation": to_lidar[:3, :3].copy(), "sensor2lidar_translation": to_lidar[:3, 3].copy(),
         }
 
-    def _sweeps(self, lidar: dict, to_global: np.ndarray) -> list[dict]:
+    def _sweeps(self, lidar: dict, global_to_lidar: np.ndarray) -> list[dict]:
         """Up to ``MAX_SWEEPS`` earlier LiDAR sample_data (mmdet3d follows ``prev``, key frames included)."""
         sweeps, sd = [], lidar
         while len(sweeps) < MAX_SWEEPS and sd.get("prev"):
             sd = self.by_token["sample_data"].get(sd["prev"])
             if sd is None:
                 break  # a sweep chain cut short (e.g. a subset without sweeps) only ends the list
-            sweeps.append(self._sensor_entry(sd, to_global))
+            sweeps.append(self._sensor_entry(sd, global_to_lidar))
         return sweeps
 
     def boxes(self, sample: dict) -> list[dict]:
@@ -229,3 +237,11 @@ class Tables:
                                        f"size (3) and rotation (4 wxyz) values")
             out.append(box)
         return out
+
+
+def _rigid_inverse(m: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 transform: [R^T | -R^T t]."""
+    out = np.eye(4)
+    out[:3, :3] = m[:3, :3].T
+    out[:3, 3] = -m[:3, :3].T @ m[:3, 3]
+    return out
