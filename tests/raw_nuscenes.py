@@ -60,7 +60,8 @@ class RawWriter:
         """Empty tables with the sensor rig (LIDAR_TOP + 6 cameras) already in."""
         self.root, self.version = Path(root), version
         self.t = {k: [] for k in ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor",
-                                  "sample_annotation", "instance", "category", "visibility", "log")}
+                                  "sample_annotation", "instance", "category", "visibility", "log",
+                                  "attribute", "map")}
         self.categories: dict[str, str] = {}
         self.instances: dict[str, dict] = {}
         for v, level in (("1", "v0-40"), ("2", "v40-60"), ("3", "v60-80"), ("4", "v80-100")):
@@ -138,6 +139,8 @@ class RawWriter:
 
     def write(self) -> Path:
         """Write the tables and the collected files; returns the root."""
+        self.t["map"] = [{"token": tok("map"), "log_tokens": [r["token"] for r in self.t["log"]],
+                          "category": "semantic_prior", "filename": ""}]
         table_dir = self.root / self.version
         table_dir.mkdir(parents=True, exist_ok=True)
         for name, rows in self.t.items():
