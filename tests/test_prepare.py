@@ -403,3 +403,22 @@ def test_bad_input_errors(raw, tmp_path):
         scene_splits("nuscenes", "v1.0-custom", ["scene-0001"], bad)
     with pytest.raises(FileNotFoundError):
         Tables(raw, "v1.0-trainval")
+
+
+def test_scene_task_reports_a_failure_and_keeps_finished_windows(raw, tmp_path):
+    """The Ray task body, called directly: window 2 (present = frame 4) has a broken info, so
+    windows 0 and 1 are written, the error is returned (naming the window), and nothing raises."""
+    from occprophet.data.prepare.scene import SceneJob, prepare_scene
+
+    tables = Tables(raw, "v1.0-mini")
+    frames = [tables.frame(s) for s in tables.scene_samples(tables.rows["scene"][0])]
+    del frames[4]["info"]["ego2global_rotation"]
+    grid = LabelGrid((-8.0, -8.0, -2.0), (8.0, 8.0, 2.0), 0.5, SHAPE, 4)
+    job = SceneJob(grid, 7, 3, "nuscenes", "gmo", str(tmp_path / "cam4docc" / "GMO"), False, None, str(raw), 3)
+    windows = [list(range(s, s + 7)) for s in range(4)]
+    result = prepare_scene({"name": "scene-0061", "split": "train", "frames": frames, "windows": windows}, job)
+    assert [w["status"] for w in result["windows"]] == ["written", "written"]
+    assert result["error"].startswith("window 4 ") and "KeyError" in result["error"]
+    assert "ego2global_rotation" in result["error"]
+    assert sorted(p.name for p in (tmp_path / "cam4docc" / "GMO_compact").iterdir()) == \
+        sorted(f"{_key('scene-0061', f)}.npz" for f in (2, 3))

@@ -64,16 +64,20 @@ def prepare_scene(scene: dict, job: SceneJob) -> dict:
     torch.set_num_threads(1)  # one core per task: the throughput figure is per core
     result = {"scene": scene["name"], "split": scene["split"], "windows": [], "depth_bytes": 0,
               "depth_files": 0, "error": None}
+    doing = "?"
     try:
         for window in scene["windows"]:
+            doing = f"window {window[job.past - 1]} (present frame of the scene)"
             result["windows"].append(_window(scene["frames"], window, job))
         if job.depth_dir:
-            for frame in scene["frames"]:
+            for f, frame in enumerate(scene["frames"]):
+                doing = f"depth of key frame {f}"
                 result["depth_bytes"] += _depth(frame["info"], job)
                 result["depth_files"] += 1
     except Exception as err:  # noqa: BLE001 - a bad scene is reported, never fatal
         where = traceback.extract_tb(err.__traceback__)[-1]
-        result["error"] = f"{type(err).__name__}: {err} (at {Path(where.filename).name}:{where.lineno})"
+        result["error"] = (f"{doing}: {type(err).__name__}: {err} "
+                           f"(at {Path(where.filename).name}:{where.lineno})")
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     return result
 
