@@ -56,9 +56,10 @@ def camera_quat(yaw_deg: float) -> list[float]:
 class RawWriter:
     """Collect scenes, then :meth:`write` the tables (and optionally images and LiDAR files)."""
 
-    def __init__(self, root: str | Path, version: str = "v1.0-mini"):
-        """Empty tables with the sensor rig (LIDAR_TOP + 6 cameras) already in."""
-        self.root, self.version = Path(root), version
+    def __init__(self, root: str | Path, version: str = "v1.0-mini", lyft: bool = False):
+        """Empty tables with the sensor rig (LIDAR_TOP + 6 cameras) already in; ``lyft``: Lyft's
+        file layout (``images/*.jpeg``, ``lidar/*.bin``) and no visibility on annotations."""
+        self.root, self.version, self.lyft = Path(root), version, lyft
         self.t = {k: [] for k in ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor",
                                   "sample_annotation", "instance", "category", "visibility", "log",
                                   "attribute", "map")}
@@ -109,6 +110,9 @@ class RawWriter:
                                            "rotation": list(rot)})
                 ext = "pcd.bin" if channel == "LIDAR_TOP" else "jpg"
                 filename = f"samples/{channel}/{name}__{channel}__{stamp}.{ext}"
+                if self.lyft:
+                    ext = "bin" if channel == "LIDAR_TOP" else "jpeg"
+                    filename = f"{'lidar' if ext == 'bin' else 'images'}/{name}_{channel}_{stamp}.{ext}"
                 w, h = IMAGE_WH if channel != "LIDAR_TOP" else (0, 0)
                 self.t["sample_data"].append({
                     "token": sd, "sample_token": samples[f], "ego_pose_token": sd,
@@ -116,9 +120,9 @@ class RawWriter:
                     "is_key_frame": True, "height": h, "width": w, "filename": filename,
                     "prev": tok(name, channel, f - 1) if f else "",
                     "next": tok(name, channel, f + 1) if f + 1 < len(poses) else ""})
-                if channel != "LIDAR_TOP" and images:
+                if ext in ("jpg", "jpeg") and images:
                     self.files.append((self.root / filename, "jpg", (f, channel)))
-                if channel == "LIDAR_TOP" and lidar is not None:
+                if ext in ("pcd.bin", "bin") and lidar is not None:
                     self.files.append((self.root / filename, "bin", lidar[f]))
             for box in frame_boxes:
                 inst = tok(name, "instance", box["id"])
@@ -128,12 +132,14 @@ class RawWriter:
                                             "last_annotation_token": ""}
                     self.t["instance"].append(self.instances[inst])
                 self.instances[inst]["nbr_annotations"] += 1
-                self.t["sample_annotation"].append({
-                    "token": tok(name, "ann", box["id"], f), "sample_token": samples[f], "instance_token": inst,
-                    "visibility_token": box.get("visibility", "4"), "attribute_tokens": [],
-                    "translation": list(box["translation"]), "size": list(box["size"]),
-                    "rotation": list(box["rotation"]), "prev": "", "next": "", "num_lidar_pts": 10,
-                    "num_radar_pts": 0})
+                ann = {"token": tok(name, "ann", box["id"], f), "sample_token": samples[f], "instance_token": inst,
+                       "visibility_token": box.get("visibility", "4"), "attribute_tokens": [],
+                       "translation": list(box["translation"]), "size": list(box["size"]),
+                       "rotation": list(box["rotation"]), "prev": "", "next": "", "num_lidar_pts": 10,
+                       "num_radar_pts": 0}
+                if self.lyft:
+                    del ann["visibility_token"]
+                self.t["sample_annotation"].append(ann)
         self.time += len(poses) * FRAME_US + 100_000_000
         return samples
 
@@ -153,7 +159,8 @@ class RawWriter:
                 f, channel = payload
                 img = np.full((IMAGE_WH[1], IMAGE_WH[0], 3), 40 + 20 * f, np.uint8)
                 img[:, :, 1] = 10 * list(CAMERAS).index(channel)
-                cv2.imwrite(str(path), img)
+                ok, data = cv2.imencode(".jpg", img)
+                path.write_bytes(data.tobytes())
         return self.root
 
 

@@ -422,3 +422,26 @@ def test_scene_task_reports_a_failure_and_keeps_finished_windows(raw, tmp_path):
     assert "ego2global_rotation" in result["error"]
     assert sorted(p.name for p in (tmp_path / "cam4docc" / "GMO_compact").iterdir()) == \
         sorted(f"{_key('scene-0061', f)}.npz" for f in (2, 3))
+
+
+def test_lyft_layout_end_to_end(cluster, tmp_path):
+    """Lyft's nuScenes-shaped release (tables in train_data/, images/*.jpeg, lidar/*.bin, flat
+    category names, no visibility): infos, labels and the Lyft reader; split from a file."""
+    root, out = tmp_path / "lyft", tmp_path / "out"
+    w = RawWriter(root, "train_data", lyft=True)
+    car = [{"id": "c", "category": "car", "translation": [4.0, 1.0, 0.5], "size": [2, 4, 1.5],
+            "rotation": yaw_quat(0)}]
+    w.add_scene("host-a101-lidar0", [([0.0, 0.0, 0.0], yaw_quat(0.0))] * 8, [car] * 8, images=True)
+    w.write()
+    (tmp_path / "splits.json").write_text('{"train": ["host-a101-lidar0"]}')
+    cfg = load_config("cpu-smoke", {**GRID, "data.dataset": "lyft", "data.root": str(out)})
+    manifest = prepare(cfg, PrepareOptions(root=str(root), out=str(out), dataset="lyft", workers=1,
+                                           splits_file=str(tmp_path / "splits.json")), log=lambda m: None)
+    assert manifest["arguments"]["version"] == "train_data" and manifest["splits"]["train"]["written"] == 2
+    ds = Cam4DOccDataset(cfg, "train", limit=0)
+    sample = ds[0]
+    # the car at world (4, 1, 0.5), ego at the origin, LiDAR at ego (1, 0, 0.5): LiDAR centre (3, 1, 0);
+    # x [1, 5] -> 18..26, y [0, 2] -> 16..20, z [-0.75, 0.75] -> 2.5, 5.5 -> 2, 6 (round half to even)
+    occupied = np.argwhere(sample["occupancy"][2].numpy() == 1)
+    assert occupied.min(0).tolist() == [18, 16, 2] and occupied.max(0).tolist() == [26, 20, 6]
+    assert len(ds) == 2 and (out / "lyft_occ_infos_train.pkl").is_file()
