@@ -425,8 +425,8 @@ def cmd_mlflow_server(args: argparse.Namespace) -> int:
 def cmd_data(args: argparse.Namespace) -> int:
     cfg = load_config(args.preset, args.overrides)
     if args.data_verb == "bench":
-        from .data.synthetic import bench
-        report = bench(cfg, n=args.sequences)
+        from .data.bench import bench
+        report = bench(cfg, n=args.sequences, split=args.split)
         print(json.dumps(report) if args.json else
               "\n".join(f"{k:28s} {v}" for k, v in report.items()))
     elif args.data_verb == "synth":
@@ -519,7 +519,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("data", help="the synthetic world: synth (write Cam4DOcc layout), bench, show")
     data_sub = p.add_subparsers(dest="data_verb", required=True)
     for verb, text in (("synth", "write N sequences in the Cam4DOcc on-disk layout"),
-                       ("bench", "sequences per second per worker"),
+                       ("bench", "sequences per second per worker (of the cache at data.root when set)"),
                        ("show", "pictures of sequences (cameras, labels over 7 frames, flow)")):
         q = data_sub.add_parser(verb, help=text)
         _add_config_args(q, default="cpu-demo")

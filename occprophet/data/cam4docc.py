@@ -80,7 +80,7 @@ from torch.utils.data import Dataset
 
 from ..config import Config
 from .batch import collate, sequence_frames
-from .transforms import augmentation_rng, draw_augmentation, normalise, resize_crop
+from .transforms import augmentation_rng, draw_augmentation, normalise_into, resize_crop
 
 log = logging.getLogger(__name__)
 
@@ -861,7 +861,7 @@ class Cam4DOccDataset(Dataset):
                 path = self.image_path(cam)
                 rgb = read_image(path)
                 op = resize_crop(rgb.shape[:2], (h, w), aug)
-                images[ti, ci] = torch.from_numpy(normalise(op.apply(rgb)))
+                normalise_into(images[ti, ci], op.apply(rgb))
                 post[ti, ci] = op.matrix
                 k = np.asarray(cam["cam_intrinsic"], np.float64)
                 if k.shape != (3, 3):
@@ -915,10 +915,14 @@ def read_image(path: Path) -> np.ndarray:
     """(H, W, 3) uint8 RGB of a camera image; errors name the file."""
     if not path.is_file():
         raise missing(path, "camera image")
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None:
+    image = cv2.imread(str(path), _IMREAD_RGB or cv2.IMREAD_COLOR)
+    if image is None:
         raise Cam4DOccDataError(path, "cannot decode camera image (corrupt or not an image)")
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return image if _IMREAD_RGB else cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+#: OpenCV >= 4.10 decodes straight to RGB (the same pixels as BGR + cvtColor, one pass less)
+_IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", None)
 
 
 def convert_labels(cfg: Config, root: str | os.PathLike, split: str = "train", *,

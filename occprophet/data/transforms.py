@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import torch
 
 from .batch import IMAGE_MEAN, IMAGE_STD
 
@@ -88,6 +89,8 @@ class ResizeCrop:
         if image.shape[:2] != self.source:
             raise ValueError(f"image is {image.shape[:2]}, this transform is for {self.source}")
         (nh, nw), (x0, y0), (oh, ow) = self.resized, self.crop, self.output
+        if (nh, nw) == self.source == (oh, ow) and (x0, y0) == (0, 0):
+            return image  # the identity (test-time crop of a network-sized image, e.g. a cache)
         if (nh, nw) != self.source:
             shrink = nh < self.source[0] and nw < self.source[1]
             image = cv2.resize(image, (nw, nh), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
@@ -115,8 +118,24 @@ def resize_crop(source_hw: tuple[int, int], output_hw: tuple[int, int], aug: Ima
 
 def normalise(image_rgb: np.ndarray) -> np.ndarray:
     """(H, W, 3) uint8 RGB -> (3, H, W) float32, ImageNet mean/std (``batch.IMAGE_MEAN/STD``)."""
-    out = (image_rgb.astype(np.float32) - _MEAN) * _INV_STD
-    return np.ascontiguousarray(out.transpose(2, 0, 1))
+    out = np.empty((3,) + image_rgb.shape[:2], np.float32)
+    normalise_into(torch.from_numpy(out), image_rgb)
+    return out
+
+
+_MEAN_T = torch.from_numpy(_MEAN).view(3, 1, 1)
+_INV_STD_T = torch.from_numpy(_INV_STD).view(3, 1, 1)
+
+
+def normalise_into(out: torch.Tensor, image_rgb: np.ndarray) -> torch.Tensor:
+    """:func:`normalise` written into ``out`` (3, H, W) float32, e.g. a slice of the batch tensor.
+
+    The same float32 ``(x - mean) * inv_std`` as numpy (bit-identical), but in three in-place
+    passes instead of five array copies: ~8x faster at 448x800, where normalising had cost more
+    than the JPEG decode.
+    """
+    out.copy_(torch.from_numpy(np.ascontiguousarray(image_rgb)).permute(2, 0, 1))
+    return out.sub_(_MEAN_T).mul_(_INV_STD_T)
 
 
 def denormalise(image: np.ndarray) -> np.ndarray:
