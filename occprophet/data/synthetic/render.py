@@ -16,7 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .scene import AGENT_CLASSES, STATIC_CLASSES, Scene
+from .scene import Scene
+from .shading import _add_noise, _box_albedo, _ground_albedo, _sky_tables
 
 NEAR = 0.05  # metres (camera z) below which geometry is clipped
 SKY, GROUND = -1, -2  # hit codes; boxes are 0..M-1 (static) and M + k (agent k)
@@ -25,9 +26,6 @@ _NO_HIT = np.iinfo(np.int64).max
 _EDGES = np.array([[0, 1], [1, 3], [3, 2], [2, 0], [4, 5], [5, 7], [7, 6], [6, 4],
                    [0, 4], [1, 5], [2, 6], [3, 7]])
 _SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
-_B_BUILDING, _B_POLE = STATIC_CLASSES.index("building"), STATIC_CLASSES.index("pole")
-_A_CAR, _A_TRUCK = AGENT_CLASSES.index("car"), AGENT_CLASSES.index("truck")
-_A_PED, _A_CYC = AGENT_CLASSES.index("pedestrian"), AGENT_CLASSES.index("cyclist")
 
 
 def box_corners(boxes: np.ndarray) -> np.ndarray:
@@ -119,21 +117,27 @@ def render(scene: Scene, intrinsics: np.ndarray, cam_to_ego: np.ndarray, image_s
     """
     frames = list(frames)
     n_cam = intrinsics.shape[0]
-    per_frame = n_cam * image_size[0] * image_size[1]
+    h, w = image_size
+    per_frame = n_cam * h * w
     group = max(1, int(max_rays // max(per_frame, 1)))
-    if group >= len(frames):
-        return _render_views(scene, intrinsics, cam_to_ego, image_size, frames, far, pair_budget, noise)
-    parts = [_render_views(scene, intrinsics, cam_to_ego, image_size, frames[i:i + group], far,
-                           pair_budget, noise, noise_offset=i)
-             for i in range(0, len(frames), group)]
-    out = {k: np.concatenate([p[k] for p in parts]) for k in ("images", "depth", "hit",
-                                                              "agent_visible", "agent_projected")}
-    out["static_count"] = parts[0]["static_count"]
+    n_f = len(frames)
+    # the groups write straight into the outputs (no concatenation copy of the images)
+    out = {"images": np.empty((n_f, n_cam, h, w, 3), np.float32),
+           "depth": np.empty((n_f, n_cam, h, w), np.float32),
+           "hit": np.empty((n_f, n_cam, h, w), np.int32),
+           "agent_visible": np.zeros((n_f, scene.num_agents), np.int64),
+           "agent_projected": np.zeros((n_f, scene.num_agents), np.int64),
+           "static_count": scene.static_boxes.shape[0]}
+    for i in range(0, n_f, group):
+        views = {k: out[k][i:i + group] for k in ("images", "depth", "hit", "agent_visible", "agent_projected")}
+        _render_views(scene, intrinsics, cam_to_ego, image_size, frames[i:i + group], far, pair_budget,
+                      noise, views, noise_offset=0 if group >= n_f else i)
     return out
 
 
 def _render_views(scene: Scene, intrinsics, cam_to_ego, image_size, frames, far, pair_budget,
-                  noise, noise_offset: int = 0) -> dict:
+                  noise, out: dict, noise_offset: int = 0) -> None:
+    """Render ``frames`` into ``out`` (the F-frame slices of :func:`render`'s arrays)."""
     frames = list(frames)
     h, w = image_size
     n_cam = intrinsics.shape[0]
@@ -267,7 +271,7 @@ def _render_views(scene: Scene, intrinsics, cam_to_ego, image_size, frames, far,
         projected += np.bincount(c_rect[col], minlength=n_rect)
         start = stop
 
-    # ---- nearest hits: exact geometry of the winning boxes
+    # ---- nearest hits: exact geometry of the winning boxes (float64, as the slab test)
     ray_b = np.nonzero(best != _NO_HIT)[0]
     col_b = best[ray_b] & ((1 << _KEY_BITS) - 1)
     rb = c_rect[col_b]
@@ -275,9 +279,10 @@ def _render_views(scene: Scene, intrinsics, cam_to_ego, image_size, frames, far,
     py_b = (ray_b % n_pix) // w
     lz_b = -ytab[r_cam[rb], py_b]
     with np.errstate(divide="ignore", invalid="ignore"):
-        z1 = (-ez[rb] - oz[rb]) / lz_b
-        z2 = (ez[rb] - oz[rb]) / lz_b
+        z1 = (-ez - oz)[rb] / lz_b
+        z2 = (ez - oz)[rb] / lz_b
     t_b = np.maximum(c_in[col_b].astype(np.float64), np.minimum(z1, z2))
+    del z1, z2
     xn_b = xn[col_b]
     lpx = ox[rb] + t_b * (xn_b * ax_[rb] + bx_[rb])
     lpy = oy[rb] + t_b * (xn_b * ay_[rb] + by_[rb])
@@ -285,25 +290,21 @@ def _render_views(scene: Scene, intrinsics, cam_to_ego, image_size, frames, far,
     visible = np.bincount(gid_b, minlength=len(boxes))
     proj_gid = np.bincount(r_gid, weights=projected, minlength=len(boxes)).astype(np.int64)
 
-    depth = np.zeros(n_view * n_pix, np.float32)
-    hit_code = np.full(n_view * n_pix, SKY, np.int32)
+    color = out["images"].reshape(n_view, h, w, 3)
+    depth = out["depth"].reshape(n_view, h, w)
+    hit_code = out["hit"].reshape(n_view, h, w)
     light = scene.light_dir.astype(np.float32)
     amb = np.float32(scene.ambient)
-
-    # sky everywhere first (gradient by elevation; per camera, the same in every frame)
-    norm_cam, mix = _sky_tables(xtab, ytab)
-    sky_cam = scene.sky_horizon + (scene.sky_zenith - scene.sky_horizon) * mix[..., None]  # (N,P,3)
-    color = np.tile(sky_cam.reshape(1, n_cam * n_pix, 3), (n_f, 1, 1)).reshape(-1, 3)
-    norm = np.tile(norm_cam.reshape(-1), n_f)
+    norm_cam, mix = _sky_tables(xtab, ytab)  # (N, P): ray length per unit depth, sky gradient
 
     # ground: world dir z = -yn, hit at t = o_z / yn on the rows below the horizon that are
-    # nearer than `far` (level rig: a row criterion); written block-wise, boxes overwrite it
+    # nearer than `far` (level rig: a row criterion), rows r0..H of every view; boxes overwrite it
     yrow = ytab[view_cam]  # (V,H)
     with np.errstate(divide="ignore"):
         t_row = np.where(yrow > 1e-6, origin[:, 2, None] / yrow, np.inf)
     rows = np.nonzero((t_row < far).all(axis=0))[0]
-    if len(rows):
-        r0 = int(rows[0])
+    r0 = int(rows[0]) if len(rows) else h
+    if r0 < h:
         tg = t_row[:, r0:, None].astype(np.float32)  # (V,Hr,1)
         xb = xtab[view_cam][:, None, :].astype(np.float32)  # (V,1,W)
         f32 = lambda a: a.astype(np.float32)[:, None, None]  # noqa: E731
@@ -311,186 +312,60 @@ def _render_views(scene: Scene, intrinsics, cam_to_ego, image_size, frames, far,
         gy = f32(origin[:, 1]) + tg * (xb * f32(right[:, 1]) + f32(fwd[:, 1]))
         gcol = _ground_albedo(scene, gx.reshape(-1), gy.reshape(-1))
         gcol *= np.float32(amb + (1 - amb) * max(float(light[2]), 0.0))
-        color.reshape(n_view, h, w, 3)[:, r0:] = gcol.reshape(n_view, h - r0, w, 3)
-        depth.reshape(n_view, h, w)[:, r0:] = tg
-        hit_code.reshape(n_view, h, w)[:, r0:] = GROUND
+        color[:, r0:] = gcol.reshape(n_view, h - r0, w, 3)
+        depth[:, r0:] = tg
+        hit_code[:, r0:] = GROUND
+    # sky above (gradient by elevation, per camera): only rows 0..r0 can show it
+    if r0 > 0:
+        mix_rows = mix.reshape(n_cam, h, w)[:, :r0]
+        sky = scene.sky_horizon + (scene.sky_zenith - scene.sky_horizon) * mix_rows[..., None]
+        color[:, :r0] = sky[view_cam]
+        depth[:, :r0] = 0.0
+        hit_code[:, :r0] = SKY
 
-    # boxes: face normal from the dominant normalised local coordinate
-    e_b = np.stack([ex[rb], ey[rb], ez[rb]], axis=1)
-    rel = np.stack([lpx, lpy, lpz], axis=1) / e_b
-    axis = np.argmax(np.abs(rel), axis=1)
-    idx = np.arange(len(rel))
-    sgn = np.sign(rel[idx, axis])
-    n_loc = np.zeros((len(rel), 3))
-    n_loc[idx, axis] = sgn
-    nx = cb[rb] * n_loc[:, 0] - sb[rb] * n_loc[:, 1]
-    ny = sb[rb] * n_loc[:, 0] + cb[rb] * n_loc[:, 1]
-    lam = np.maximum(nx * light[0] + ny * light[1] + n_loc[:, 2] * light[2], 0.0)
+    # boxes: face normal from the dominant normalised local coordinate (np.argmax's first-max rule)
+    ex_b, ey_b, ez_b = ex[rb], ey[rb], ez[rb]
+    rx, ry, rz = lpx / ex_b, lpy / ey_b, lpz / ez_b
+    ax, ay, az = np.abs(rx), np.abs(ry), np.abs(rz)
+    axis = np.where((ax >= ay) & (ax >= az), 0, np.where(ay >= az, 1, 2))
+    sgn = np.sign(np.where(axis == 0, rx, np.where(axis == 1, ry, rz))).astype(np.int64)
+    del rx, ry, rz, ax, ay, az
+    # Lambert shade per (rect, face): 3 axes x signs -1/0/+1, the per-pixel formula on 9 normals
+    shade_tab = np.empty((n_rect, 9), np.float32)
+    for a in range(3):
+        for sign in (-1, 0, 1):
+            n_loc = np.zeros(3)
+            n_loc[a] = sign
+            nx = cb * n_loc[0] - sb * n_loc[1]
+            ny = sb * n_loc[0] + cb * n_loc[1]
+            lam = np.maximum(nx * light[0] + ny * light[1] + n_loc[2] * light[2], 0.0)
+            shade_tab[:, 3 * a + sign + 1] = (amb + (1 - amb) * lam) * (1.0 - 0.06 * (np.full(n_rect, a) == 0))
+    shade = shade_tab.reshape(-1)[rb * 9 + 3 * axis + sgn + 1]
     code_b = codes[gid_b]
-    albedo = _box_albedo(scene, code_b, m_static, (lpx, lpy, lpz), e_b, axis, boxes[gid_b, 2])
-    shade = ((amb + (1 - amb) * lam) * (1.0 - 0.06 * (axis == 0))).astype(np.float32)
-    color[ray_b] = albedo * shade[:, None]
-    depth[ray_b] = t_b
-    hit_code[ray_b] = code_b
+    albedo = _box_albedo(scene, code_b, m_static, (lpx, lpy, lpz), (ex_b, ey_b, ez_b), axis, boxes[gid_b, 2])
+    flat_color = color.reshape(-1, 3)
+    flat_color[ray_b] = albedo * shade[:, None]
+    flat_depth = depth.reshape(-1)
+    flat_depth[ray_b] = t_b
+    hit_code.reshape(-1)[ray_b] = code_b
 
-    # haze with distance, pixel noise
-    fog = (1.0 - np.exp(-(depth * norm) / np.float32(scene.fog_distance)))[:, None]
-    color += (scene.sky_horizon - color) * fog
+    # haze with distance (sky has depth 0: no haze), pixel noise
+    fog_distance = np.float32(scene.fog_distance)
+    if r0 < h:
+        blk = np.exp(-(depth[:, r0:] * norm_cam.reshape(n_cam, h, w)[view_cam, r0:]) / fog_distance)
+        fog = (1.0 - blk)[..., None]
+        color[:, r0:] += (scene.sky_horizon - color[:, r0:]) * fog
+    above = ray_b[py_b < r0]  # boxes seen in the sky rows
+    if len(above):
+        norm_b = norm_cam.reshape(-1)[(above // n_pix) % n_cam * n_pix + above % n_pix]
+        fog = (1.0 - np.exp(-(flat_depth[above] * norm_b) / fog_distance))[:, None]
+        flat_color[above] += (scene.sky_horizon - flat_color[above]) * fog
     if noise and scene.noise_sigma > 0:
-        _add_noise(color.reshape(-1), scene.noise_seed + 7919 * noise_offset, np.float32(scene.noise_sigma))
+        _add_noise(flat_color.reshape(-1), scene.noise_seed + 7919 * noise_offset, np.float32(scene.noise_sigma))
     np.clip(color, 0.0, 1.0, out=color)
 
     # per-agent visibility statistics per frame
-    agent_visible = np.zeros((n_f, n_agents), np.int64)
-    agent_projected = np.zeros((n_f, n_agents), np.int64)
     is_agent = codes >= m_static
     ag = codes[is_agent] - m_static
-    np.add.at(agent_visible, (gid_frame[is_agent], ag), visible[is_agent])
-    np.add.at(agent_projected, (gid_frame[is_agent], ag), proj_gid[is_agent])
-
-    return {
-        "images": color.reshape(n_f, n_cam, h, w, 3),
-        "depth": depth.reshape(n_f, n_cam, h, w),
-        "hit": hit_code.reshape(n_f, n_cam, h, w),
-        "agent_visible": agent_visible,
-        "agent_projected": agent_projected,
-        "static_count": m_static,
-    }
-
-
-_SKY_CACHE: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
-
-
-def _sky_tables(xtab: np.ndarray, ytab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per camera pixel: ray length for unit depth (N, P) and sky gradient weight (N, P)."""
-    key = xtab.tobytes() + ytab.tobytes()
-    hit = _SKY_CACHE.get(key)
-    if hit is None:
-        n, w = xtab.shape
-        h = ytab.shape[1]
-        xg = np.broadcast_to(xtab[:, None, :], (n, h, w))
-        yg = np.broadcast_to(ytab[:, :, None], (n, h, w))
-        norm = np.sqrt(xg * xg + yg * yg + 1.0).astype(np.float32).reshape(n, h * w)
-        mix = np.clip(-yg.reshape(n, h * w) / norm * 2.5, 0, 1).astype(np.float32)
-        if len(_SKY_CACHE) > 8:
-            _SKY_CACHE.clear()
-        hit = _SKY_CACHE[key] = (norm, mix)
-    return hit
-
-
-_NOISE_BANK: dict[str, np.ndarray] = {}
-_BANK_SIZE = 1 << 21
-
-
-def _add_noise(flat: np.ndarray, seed: int, sigma: np.float32) -> None:
-    """Add N(0, sigma^2) pixel noise in place: windows of a fixed bank at offsets drawn from ``seed``."""
-    bank = _NOISE_BANK.get("bank")
-    if bank is None:
-        bank = np.random.default_rng(12345).standard_normal(2 * _BANK_SIZE, dtype=np.float32)
-        _NOISE_BANK["bank"] = bank
-    rng = np.random.default_rng(seed)
-    for start in range(0, flat.size, _BANK_SIZE):
-        n = min(_BANK_SIZE, flat.size - start)
-        o = int(rng.integers(0, _BANK_SIZE))
-        flat[start:start + n] += bank[o:o + n] * sigma
-
-
-def _fmod(v: np.ndarray, p: float) -> np.ndarray:
-    """v mod p in [0, p) (float32; faster than np.mod)."""
-    p = np.float32(p)
-    return v - np.floor(v * (np.float32(1.0) / p)) * p
-
-
-def _atan2_fast(y: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """float32 atan2 with ~1e-6 rad error (polynomial after octant reduction)."""
-    ax, ay = np.abs(x), np.abs(y)
-    a = np.minimum(ax, ay) / (np.maximum(ax, ay) + np.float32(1e-30))
-    s = a * a
-    r = np.float32(-0.01172120)
-    for c in (0.05265332, -0.11643287, 0.19354346, -0.33262347, 0.99997726):
-        r = r * s + np.float32(c)
-    r = r * a
-    r = np.where(ay > ax, np.float32(np.pi / 2) - r, r)
-    r = np.where(x < 0, np.float32(np.pi) - r, r)
-    return np.where(y < 0, -r, r)
-
-
-def _to_road_fast(road, x: np.ndarray, y: np.ndarray):
-    """float32 :meth:`Road.to_road` for textures."""
-    k = road.curvature
-    if abs(k) < 1e-9:
-        return x, y
-    r = np.float32(1.0 / k)
-    sgn = np.float32(1.0 if r > 0 else -1.0)
-    qy = y - r
-    s = r * _atan2_fast(x * sgn, -qy * sgn)
-    d = r - sgn * np.sqrt(x * x + qy * qy)
-    return s, d
-
-
-def _ground_albedo(scene: Scene, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Ground colour at world (x, y): terrain, sidewalk slabs, kerb, asphalt, lane markings."""
-    road = scene.road
-    x = x.astype(np.float32, copy=False)
-    y = y.astype(np.float32, copy=False)
-    s, d = _to_road_fast(road, x, y)
-    ad = np.abs(d)
-    edge = np.where(d < 0, np.float32(road.edge(-1)), np.float32(road.edge(1)))
-    off = ad - edge  # < 0 on the road
-    lanes_w = np.float32(road.lanes_per_direction * road.lane_width)
-    # material ids: 0 terrain, 1 sidewalk, 2 slab joint, 3 asphalt, 4 white, 5 yellow, 6 kerb
-    mat = np.where(off < road.sidewalk_width, 1, 0).astype(np.uint8)
-    joint = (_fmod(s, 2.0) < 0.06) | (_fmod(off, 1.5) < 0.05)
-    mat[(mat == 1) & joint] = 2
-    mat[off < 0] = 3
-    lane = _fmod(ad, road.lane_width)
-    divider = (np.minimum(lane, road.lane_width - lane) < 0.08) & (ad > 1.0) & (ad < lanes_w - 1.0) & \
-        (_fmod(s, road.dashed_period) < road.dash_length)
-    mat[divider | (np.abs(ad - lanes_w) < 0.1)] = 4
-    mat[np.abs(ad - 0.14) < 0.08] = 5
-    mat[np.abs(off) < 0.15] = 6
-    palette = np.stack([scene.terrain, scene.sidewalk, scene.sidewalk * 0.85, scene.asphalt,
-                        np.float32([0.92, 0.92, 0.9]), np.float32([0.9, 0.75, 0.15]),
-                        np.float32([0.75, 0.74, 0.72])]).astype(np.float32)
-    tex = np.float32(1.0) + np.float32(0.04) * np.sin(np.float32(0.9) * x + np.float32(0.3) * y,
-                                                     dtype=np.float32)
-    return np.take(palette, mat, axis=0) * tex[:, None]
-
-
-def _box_albedo(scene: Scene, code, m_static, local, half, axis, centre_z) -> np.ndarray:
-    px, py, pz = local
-    out = np.empty((len(code), 3), np.float32)
-    is_static = code < m_static
-    st = np.nonzero(is_static)[0]
-    ag = np.nonzero(~is_static)[0]
-    if len(st):
-        out[st] = scene.static_color[code[st]]
-        cls = scene.static_class[code[st]]
-        bld = st[cls == _B_BUILDING]
-        if len(bld):
-            # windows on the walls: face coordinate along the wall, height above the ground
-            side = axis[bld] != 2
-            along = np.where(axis[bld] == 0, py[bld], px[bld])
-            zg = pz[bld] + centre_z[bld]
-            top = 2 * half[bld, 2]
-            win = side & (np.mod(along, 3.0) > 0.9) & (np.mod(along, 3.0) < 2.2) & \
-                (np.mod(zg, 3.2) > 1.1) & (np.mod(zg, 3.2) < 2.5) & (zg > 1.0) & (zg < top - 0.6)
-            out[bld[win]] = np.float32([0.16, 0.2, 0.28])
-            out[bld[axis[bld] == 2]] *= 0.7  # roofs
-    if len(ag):
-        k = code[ag] - m_static
-        out[ag] = scene.agent_color[k]
-        cls = scene.agent_class[k]
-        zr = (pz[ag] + half[ag, 2]) / (2 * half[ag, 2])  # 0 bottom .. 1 top
-        xr = px[ag] / half[ag, 0]
-        vehicle = (cls == _A_CAR) | (cls == _A_TRUCK)
-        side = axis[ag] != 2
-        glass = vehicle & side & (zr > 0.58) & (zr < 0.92) & (np.abs(xr) < 0.8)
-        glass |= (cls == _A_TRUCK) & side & (zr > 0.55) & (xr > 0.72)
-        wheel = vehicle & side & (zr < 0.25) & (np.abs(np.abs(xr) - 0.62) < 0.18)
-        out[ag[glass]] = np.float32([0.1, 0.12, 0.16])
-        out[ag[wheel]] = np.float32([0.05, 0.05, 0.05])
-        person = (cls == _A_PED) | (cls == _A_CYC)
-        out[ag[person & (zr < 0.48)]] *= 0.45  # trousers / bicycle
-        out[ag[person & (zr > 0.86)]] = np.float32([0.8, 0.62, 0.5])  # head
-    return out
+    np.add.at(out["agent_visible"], (gid_frame[is_agent], ag), visible[is_agent])
+    np.add.at(out["agent_projected"], (gid_frame[is_agent], ag), proj_gid[is_agent])
