@@ -89,6 +89,7 @@ def generate_sequence(cfg: Config, split: str = "train", index: int = 0, *, grou
 
 _MEAN = np.asarray(IMAGE_MEAN, np.float32)
 _STD = np.asarray(IMAGE_STD, np.float32)
+_MEAN_T, _STD_T = torch.from_numpy(_MEAN).view(3, 1, 1), torch.from_numpy(_STD).view(3, 1, 1)
 
 
 def to_sample(seq: SyntheticSequence, debug: bool = False, depth: bool = False) -> dict:
@@ -97,10 +98,14 @@ def to_sample(seq: SyntheticSequence, debug: bool = False, depth: bool = False) 
     ``depth`` adds the optional ``depth`` targets (T, N, H, W): the rendered camera-z depth in
     metres, 0 for sky (dense, unlike LiDAR).  ``debug`` adds ``depth`` and ``hit`` (T, N, H, W).
     """
-    t, n = seq.images.shape[:2]
-    images = ((seq.images - _MEAN) / _STD).transpose(0, 1, 4, 2, 3)  # (T,N,3,H,W)
+    t, n, h, w = seq.images.shape[:4]
+    # (T,N,H,W,3) -> (T,N,3,H,W), (x - mean) / std: numpy's float32 arithmetic, in place in the
+    # output tensor (a third of the time of numpy's temporaries at paper size)
+    images = torch.empty((t, n, 3, h, w), dtype=torch.float32)
+    images.copy_(torch.from_numpy(seq.images).permute(0, 1, 4, 2, 3))
+    images.sub_(_MEAN_T).div_(_STD_T)
     sample = {
-        "images": torch.from_numpy(np.ascontiguousarray(images, np.float32)),
+        "images": images,
         "intrinsics": torch.from_numpy(np.broadcast_to(seq.intrinsics, (t, n, 3, 3)).copy()),
         "cam_to_ego": torch.from_numpy(np.broadcast_to(seq.cam_to_ego, (t, n, 4, 4)).copy()),
         "img_aug": torch.eye(3).expand(t, n, 3, 3).clone(),

@@ -349,17 +349,18 @@ def _render_views(scene: Scene, intrinsics, cam_to_ego, image_size, frames, far,
     flat_depth[ray_b] = t_b
     hit_code.reshape(-1)[ray_b] = code_b
 
-    # haze with distance (sky has depth 0: no haze), pixel noise
+    # haze with distance, per view from its first row that is not pure sky (sky has depth 0, and
+    # its haze factor is exactly 0); ray_b is sorted, so a view's first box hit is its top one
     fog_distance = np.float32(scene.fog_distance)
-    if r0 < h:
-        blk = np.exp(-(depth[:, r0:] * norm_cam.reshape(n_cam, h, w)[view_cam, r0:]) / fog_distance)
-        fog = (1.0 - blk)[..., None]
-        color[:, r0:] += (scene.sky_horizon - color[:, r0:]) * fog
-    above = ray_b[py_b < r0]  # boxes seen in the sky rows
-    if len(above):
-        norm_b = norm_cam.reshape(-1)[(above // n_pix) % n_cam * n_pix + above % n_pix]
-        fog = (1.0 - np.exp(-(flat_depth[above] * norm_b) / fog_distance))[:, None]
-        flat_color[above] += (scene.sky_horizon - flat_color[above]) * fog
+    norm_views = norm_cam.reshape(n_cam, h, w)
+    first = np.searchsorted(ray_b, np.arange(n_view) * n_pix)
+    for v in range(n_view):
+        top = r0
+        if first[v] < len(ray_b) and ray_b[first[v]] < (v + 1) * n_pix:
+            top = min(top, int(py_b[first[v]]))
+        if top < h:
+            fog = 1.0 - np.exp(-(depth[v, top:] * norm_views[view_cam[v], top:]) / fog_distance)
+            color[v, top:] += (scene.sky_horizon - color[v, top:]) * fog[..., None]
     if noise and scene.noise_sigma > 0:
         _add_noise(flat_color.reshape(-1), scene.noise_seed + 7919 * noise_offset, np.float32(scene.noise_sigma))
     np.clip(color, 0.0, 1.0, out=color)
