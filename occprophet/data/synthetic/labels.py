@@ -248,8 +248,10 @@ def static_gso(scene: Scene, cfg: Config, ground_gso: bool = False) -> np.ndarra
 
 
 def _draw_agents(occ: np.ndarray, inst: np.ndarray | None, boxes: np.ndarray, ids: np.ndarray,
-                 draw_fine: np.ndarray, draw_inflated: np.ndarray, grid: Grid, task: str) -> None:
-    """Draw one frame's agents into ``occ`` (uint8 classes) and ``inst`` (instance ids)."""
+                 draw_fine: np.ndarray, draw_inflated: np.ndarray, grid: Grid, task: str,
+                 drawn: list | None = None) -> None:
+    """Draw one frame's agents into ``occ`` (uint8 classes) and ``inst`` (instance ids); the
+    blocks written in ``inst`` are appended to ``drawn`` (a list) when given."""
     fine_instances = gmo_mode(task) == "fine"
     for b in np.nonzero(draw_fine)[0]:
         cells = fine_cells(boxes[b], grid)
@@ -259,6 +261,8 @@ def _draw_agents(occ: np.ndarray, inst: np.ndarray | None, boxes: np.ndarray, id
         occ[sl][mask] = 1
         if inst is not None and fine_instances:
             inst[sl][mask] = ids[b]
+            if drawn is not None:
+                drawn.append(sl)
     for b in np.nonzero(draw_inflated)[0]:
         sl = inflated_cells(boxes[b], grid)
         if sl is None:
@@ -266,6 +270,8 @@ def _draw_agents(occ: np.ndarray, inst: np.ndarray | None, boxes: np.ndarray, id
         occ[sl] = 1
         if inst is not None:
             inst[sl] = ids[b]
+            if drawn is not None:
+                drawn.append(sl)
 
 
 def _draw_flags(task: str, kept_inflated: np.ndarray, kept_fine: np.ndarray, valid: np.ndarray):
@@ -278,9 +284,13 @@ def _draw_flags(task: str, kept_inflated: np.ndarray, kept_fine: np.ndarray, val
 
 # ------------------------------------------------------------------------------------ flow
 
-def _block_instances(inst: np.ndarray, stride: int):
-    """Majority-vote instance per feature block: (block coords (n,3), ids (n,))."""
-    flat = np.flatnonzero(inst)
+def _block_instances(inst: np.ndarray, stride: int, cells: np.ndarray | None = None):
+    """Majority-vote instance per feature block: (block coords (n,3), ids (n,)).
+
+    ``cells``: sorted flat indices that hold every non-zero of ``inst`` (:func:`_cells_of`), so
+    that the 10 M-voxel volume of the paper grid is not scanned.
+    """
+    flat = np.flatnonzero(inst) if cells is None else cells[inst.ravel()[cells] != 0]
     if len(flat) == 0:
         return np.zeros((0, 3), np.int64), np.zeros(0, np.int64)
     ids = inst.ravel()[flat].astype(np.int64)
@@ -304,6 +314,16 @@ def _block_instances(inst: np.ndarray, stride: int):
     wb, wid = wb[win], wid[win]
     coords = np.stack(np.unravel_index(wb, (fx, fy, fz)), axis=1)
     return coords, wid
+
+
+def _cells_of(blocks: list, shape: tuple[int, int, int]) -> np.ndarray:
+    """Sorted unique flat indices of the voxels of index blocks (tuples of 3 slices)."""
+    if not blocks:
+        return np.zeros(0, np.int64)
+    _, ny, nz = shape
+    parts = [((np.arange(a.start, a.stop)[:, None, None] * ny + np.arange(b.start, b.stop)[None, :, None]) * nz
+              + np.arange(c.start, c.stop)[None, None, :]).ravel() for a, b, c in blocks]
+    return np.unique(np.concatenate(parts))
 
 
 def flow_from_instances(instances, stride: int, feature_shape) -> tuple[np.ndarray, np.ndarray]:
@@ -354,10 +374,12 @@ def occupancy_and_flow(scene: Scene, tracks: BoxTracks, cfg: Config, ground_gso:
     for f in range(s):
         if gso is not None:
             occ[f][gso] = 2
-        inst[:] = 0
+        drawn: list = []
         _draw_agents(occ[f], inst, boxes[:, f], tracks.instance_id, draw_fine[:, f],
-                     draw_inflated[:, f], grid, task)
-        per_frame.append(_block_instances(inst, grid.stride))
+                     draw_inflated[:, f], grid, task, drawn)
+        cells = _cells_of(drawn, grid.shape)
+        per_frame.append(_block_instances(inst, grid.stride, cells))
+        inst.ravel()[cells] = 0  # back to all zeros, touching only what was drawn
     flow, flow_valid = flow_from_instances(per_frame, grid.stride, grid.feature_shape)
     return occ, flow, flow_valid
 
