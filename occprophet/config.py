@@ -177,6 +177,11 @@ class DataConfig(_Strict):
     train_sequences: int = Field(23930, ge=1)
     val_sequences: int = Field(5119, ge=1)
     num_workers: int = Field(2, ge=0)  # DataLoader worker processes per training worker
+    # samples each DataLoader worker keeps ready (torch's prefetch_factor; used when num_workers
+    # > 0): num_workers * prefetch_factor batches are in flight while the step runs.  Workers are
+    # not persistent: the train loader is rebuilt per epoch so that the epoch-seeded augmentation
+    # (Cam4DOcc readers) reaches the workers and a resumed run continues mid-epoch
+    prefetch_factor: int = Field(2, ge=1)
     # synthetic world: multiplier of the agents (and street furniture) per 100 m of road; the
     # label rules stay Cam4DOcc's. > 1 gives more GMO voxels per sample (the demo's easier world)
     synthetic_density: float = Field(1.0, gt=0, le=4)

@@ -46,10 +46,10 @@ def reader_bench(cfg: Config, n: int = 20, split: str = "train") -> dict:
         ds._images, ds._labels = timed("images", ds._images), timed("labels", ds._labels)
         ds[0]  # first touch of the files (page cache) is not the steady state
         stage.update(images=0.0, labels=0.0)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for i in range(n):
             ds[i % len(ds)]
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     finally:
         torch.set_num_threads(threads)
         cv2.setNumThreads(cv_threads)
@@ -58,6 +58,7 @@ def reader_bench(cfg: Config, n: int = 20, split: str = "train") -> dict:
         "preset": cfg.preset, "source": f"{ds.dataset_name} reader at {cfg.data.root}",
         "windows": len(ds), "sequences": n, "seconds": wall, "sequences_per_s": n / wall,
         "ms_per_sequence": 1e3 * wall / n,
+        "cpu_ms_per_sequence": 1e3 * cpu / n, "sequences_per_cpu_s": n / cpu,
         "ms_images": 1e3 * stage["images"] / n, "ms_labels": 1e3 * stage["labels"] / n,
         "ms_other": 1e3 * (wall - stage["images"] - stage["labels"]) / n,
         "augment": ds.augment, "image_size": (h, w), "cameras": cfg.cameras.num_cameras,

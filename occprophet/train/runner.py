@@ -136,7 +136,8 @@ class TrainRunner:
         return torch.utils.data.DataLoader(
             dataset, batch_size=batch_size, sampler=sampler, num_workers=workers,
             collate_fn=collate, drop_last=True, persistent_workers=False, generator=generator,
-            pin_memory=self.device.type == "cuda", prefetch_factor=2 if workers else None)
+            pin_memory=self.device.type == "cuda",
+            prefetch_factor=self.cfg.data.prefetch_factor if workers else None)
 
     def next_batch(self) -> dict:
         """The next training batch; epochs roll over, and a restored run continues mid-epoch."""
@@ -144,6 +145,8 @@ class TrainRunner:
             if self._epoch_iter is None:
                 done_in_epoch = self.state.step - self.state.epoch * self.steps_per_epoch
                 self.sampler.set_position(self.state.epoch, done_in_epoch * self.cfg.train.batch_size)
+                if hasattr(self.train_set, "set_epoch"):  # epoch-seeded augmentation (Cam4DOcc)
+                    self.train_set.set_epoch(self.state.epoch)
                 self._epoch_iter = iter(self._loader(self.train_set, self.sampler,
                                                      self.cfg.train.batch_size))
             try:

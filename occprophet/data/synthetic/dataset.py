@@ -182,14 +182,15 @@ class SyntheticDataset(Dataset):
 
 
 def bench(cfg: Config, n: int = 20, split: str = "train", start: int = 0) -> dict:
-    """Sequences/second of one single-threaded worker making ``n`` samples (tensors included)."""
+    """Sequences/second of one single-threaded worker making ``n`` samples (tensors included);
+    the ``ms_*`` stages are wall time."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         totals = {"scene_s": 0.0, "render_s": 0.0, "labels_s": 0.0, "tensor_s": 0.0}
         ds = SyntheticDataset(cfg, split)
         ds.length = max(ds.length, start + n)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for i in range(start, start + n):
             seq = ds.sequence(i)
             t1 = time.perf_counter()
@@ -197,13 +198,16 @@ def bench(cfg: Config, n: int = 20, split: str = "train", start: int = 0) -> dic
             totals["tensor_s"] += time.perf_counter() - t1
             for k, v in seq.timings.items():
                 totals[k] += v
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     finally:
         torch.set_num_threads(threads)
     h, w = cfg.cameras.image_size
     return {
         "preset": cfg.preset, "sequences": n, "seconds": wall, "sequences_per_s": n / wall,
         "ms_per_sequence": 1e3 * wall / n,
+        # CPU time of this process: the figure to compare on a shared machine, where wall time
+        # also counts the waits for a core
+        "cpu_ms_per_sequence": 1e3 * cpu / n, "sequences_per_cpu_s": n / cpu,
         **{f"ms_{k[:-2]}": 1e3 * v / n for k, v in totals.items()},
         "image_size": (h, w), "cameras": cfg.cameras.num_cameras,
         "observed_frames": cfg.model.past_frames, "label_shape": tuple(cfg.grid.label_shape),
