@@ -16,13 +16,14 @@ import pytest
 import torch
 
 from occprophet.config import load_config
+from occprophet.data.batch import IMAGE_MEAN, IMAGE_STD
 from occprophet.data.cam4docc import (FINE_GMO, FINE_GSO, Cam4DOccDataError, Cam4DOccDataset,
                                       build_windows, collate, fine_class_map, fine_to_present,
                                       frame_to_frame, label_key, load_infos, matrix_to_quaternion,
                                       quaternion_to_matrix, read_ragged_labels, write_ragged)
 from occprophet.data.export import export_cam4docc, export_synthetic
 from occprophet.data.transforms import (ImageAug, augmentation_rng, draw_augmentation, normalise,
-                                        resize_crop)
+                                        normalise_into, resize_crop)
 
 torch.set_num_threads(1)
 SMOKE = {"data.train_sequences": 4, "data.val_sequences": 2}
@@ -435,6 +436,32 @@ def test_reader_train_augmentation(export_root):
     np.testing.assert_allclose(a["img_aug"][0, 1].numpy(), op.matrix)
     front = cfg.cameras.names.index("CAM_FRONT")
     torch.testing.assert_close(a["images"][0, front], torch.from_numpy(normalise(op.apply(rgb))))
+
+
+def test_normalise_is_the_imagenet_formula():
+    """The in-place torch normalisation is numpy's float32 (x - 255 mean) / (255 std), bit for bit,
+    also from a non-contiguous image into a slice of a batch tensor."""
+    rgb = np.random.default_rng(3).integers(0, 256, (9, 14, 3), dtype=np.uint8)
+    mean = np.float32(255) * np.asarray(IMAGE_MEAN, np.float32)
+    inv_std = np.float32(1) / (np.float32(255) * np.asarray(IMAGE_STD, np.float32))
+    want = ((rgb.astype(np.float32) - mean) * inv_std).transpose(2, 0, 1)
+    np.testing.assert_array_equal(normalise(rgb), want)
+    batch = torch.full((2, 3, 9, 14), 7.0)
+    normalise_into(batch[1], rgb[:, ::-1])
+    np.testing.assert_array_equal(batch[1].numpy(), want[:, :, ::-1])
+    assert (batch[0] == 7.0).all()
+    np.testing.assert_allclose(want[:, 4, 5], (rgb[4, 5] / 255.0 - IMAGE_MEAN) / IMAGE_STD, rtol=1e-5)
+
+
+def test_reader_bench_reads_the_cache(export_root):
+    from occprophet.data.bench import bench
+
+    report = bench(_reader_cfg(export_root), n=3, split="val")
+    assert report["source"].startswith("nuscenes reader") and report["windows"] == 2
+    assert report["sequences"] == 3 and report["sequences_per_s"] > 0
+    assert report["ms_images"] > 0 and report["ms_labels"] > 0
+    assert report["ms_images"] + report["ms_labels"] <= report["ms_per_sequence"] + 1e-6
+    assert bench(_cfg(), n=1)["source"].startswith("synthetic")  # no data.root: the generator
 
 
 # ------------------------------------------------------------------------------ (6) dtypes
