@@ -431,7 +431,9 @@ def cmd_data(args: argparse.Namespace) -> int:
               "\n".join(f"{k:28s} {v}" for k, v in report.items()))
     elif args.data_verb == "synth":
         from .data.export import export_synthetic
-        out = export_synthetic(cfg, args.out, sequences=args.sequences, split=args.split)
+        out = export_synthetic(cfg, args.out, sequences=args.sequences, split=args.split,
+                               jpeg_quality=args.jpeg_quality, jpeg_chroma=args.jpeg_chroma,
+                               label_formats=tuple(args.labels), write_instance="ragged" in args.labels)
         print(json.dumps(out, indent=2, default=str) if isinstance(out, dict) else out)
     elif args.data_verb == "show":
         from .data.synthetic import SyntheticDataset, show
@@ -530,6 +532,14 @@ def build_parser() -> argparse.ArgumentParser:
             q.add_argument("--index", type=int, nargs="+", default=[0])
         else:
             q.add_argument("--sequences", type=int, default=20)
+        if verb == "synth":
+            q.add_argument("--jpeg-quality", type=int, default=98, help="JPEG quality (default 98)")
+            q.add_argument("--jpeg-chroma", choices=["444", "420"], default="444",
+                           help="chroma subsampling; 420 (with --jpeg-quality 95) decodes ~2x faster: "
+                                "a training cache")
+            q.add_argument("--labels", nargs="+", choices=["ragged", "compact"], default=["ragged", "compact"],
+                           help="label files: Cam4DOcc's ragged npz (6.5 MB a paper-size window) and/or "
+                                "our compact one (12 kB; all a training cache needs)")
         q.add_argument("--json", action="store_true")
         q.set_defaults(fn=cmd_data)
 

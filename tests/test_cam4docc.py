@@ -89,6 +89,29 @@ def test_round_trip_matches_synthetic(export_root, synthetic, split):
                                                                           ds[1]["present_token"]]
 
 
+def test_training_cache_compact_labels_and_420_jpegs(tmp_path, synthetic, export_root):
+    """The cache flavour (``data synth --jpeg-quality 95 --jpeg-chroma 420 --labels compact``):
+    labels exact, images a bit further from the source than the default export's, smaller files."""
+    cfg = _cfg()
+    report = export_cam4docc(synthetic["val"], cfg, tmp_path, "val", label_formats=("compact",),
+                             write_instance=False, jpeg_quality=95, jpeg_chroma="420")
+    assert report["bytes"]["ragged"] == 0 and not (tmp_path / "cam4docc" / "GMO").exists()
+    fine = Cam4DOccDataset(_reader_cfg(export_root), "val", augment=False)
+    ds = Cam4DOccDataset(_reader_cfg(tmp_path), "val", augment=False)
+    assert len(ds) == len(synthetic["val"])
+    errors = []
+    for i, want in enumerate(synthetic["val"]):
+        got = ds[i]
+        for key in ("occupancy", "flow_valid", "flow"):
+            assert torch.equal(got[key], want[key]), key
+        errors.append(((got["images"] - want["images"]).abs().mean(),
+                       (fine[i]["images"] - want["images"]).abs().mean()))
+    # normalised units: 0.12 ~ 7 grey levels (measured 0.07-0.08 on these noisy 32x64 images)
+    assert all(e420 < 0.12 and e444 < e420 for e420, e444 in errors)
+    with pytest.raises(ValueError, match="jpeg_chroma"):
+        export_cam4docc(synthetic["val"], cfg, tmp_path / "x", "val", jpeg_chroma="422")
+
+
 def test_round_trip_lyft_layout_and_lidar_mount(tmp_path, synthetic):
     """Lyft layout (images/, GMO_lyft) and a non-identity lidar2ego: the ego-motion formula still
     reproduces the sample's motion and cam_to_ego comes back as camera -> LiDAR."""

@@ -13,7 +13,8 @@ S key frames:
   ``inv(L2E_{k+1}) inv(E2G_{k+1}) E2G_k L2E_k`` gives back ``ego_motion[k]`` (to float rounding);
   ``ego_motion[S-1]`` has no successor in the scene and comes back as the identity.
 - ``<out>/samples/CAM_*/<token>__<CAM>__<timestamp>.jpg`` (lyft: ``images/*.jpeg``): the observed
-  frames' images, de-normalised to uint8 RGB, JPEG quality 98, 4:4:4 chroma.  The infos also list
+  frames' images, de-normalised to uint8 RGB, JPEG quality 98, 4:4:4 chroma (``jpeg_quality``,
+  ``jpeg_chroma``: a training cache decodes twice as fast at 95 / 4:2:0).  The infos also list
   the future frames' image paths; those files are not written (the reader never opens them).
   ``cam_intrinsic = img_aug @ K`` (the exported image *is* the network image), ``sensor2lidar`` =
   ``cam_to_ego``.  ``data_path`` is written as ``./data/<dataset>/samples/CAM_*/<file>``, so the
@@ -51,6 +52,9 @@ from .transforms import denormalise
 #: contract class -> nuScenes-Occupancy raw class written for the fine-grained tasks
 FINE_RAW = {1: 4, 2: 15}
 JPEG_QUALITY = 98
+#: chroma subsampling of the exported JPEGs: 4:4:4 (default, fidelity) or 4:2:0 (nuScenes' own;
+#: a training cache that decodes ~2x faster, measured at 448x800: q95 4:2:0 3.6 ms vs q98 4:4:4 8.4 ms)
+JPEG_CHROMA = ("444", "420")
 START_TIME_US = 1_533_151_603_547_590  # a nuScenes-like epoch
 SCENE_GAP_US = 100_000_000
 SPLIT_GAP_US = 100_000_000_000  # 1e5 s: room for 1000 scenes per split
@@ -76,11 +80,11 @@ def integrate_poses(ego_motion: np.ndarray) -> np.ndarray:
     return poses
 
 
-def _write_jpeg(path: Path, rgb: np.ndarray, quality: int) -> None:
+def _write_jpeg(path: Path, rgb: np.ndarray, quality: int, chroma: str = "444") -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
     if hasattr(cv2, "IMWRITE_JPEG_SAMPLING_FACTOR"):
-        params += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
+        params += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, getattr(cv2, f"IMWRITE_JPEG_SAMPLING_FACTOR_{chroma}")]
     if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), params):
         raise OSError(f"cv2 could not write {path}")
 
@@ -106,7 +110,7 @@ def sparse_labels(sample: dict, task: str) -> tuple[WindowLabels, list[np.ndarra
 
 def export_cam4docc(samples: Iterable[dict], cfg: Config, out_dir: str | os.PathLike, split: str = "train", *,
                     dataset: str = "nuscenes", label_formats: tuple[str, ...] = ("ragged", "compact"),
-                    write_instance: bool = True, jpeg_quality: int = JPEG_QUALITY,
+                    write_instance: bool = True, jpeg_quality: int = JPEG_QUALITY, jpeg_chroma: str = "444",
                     lidar2ego: np.ndarray | None = None, start_time_us: int | None = None) -> dict:
     """Write ``samples`` (contract samples without the batch dim) under ``out_dir``; returns a report.
 
@@ -115,6 +119,8 @@ def export_cam4docc(samples: Iterable[dict], cfg: Config, out_dir: str | os.Path
     ``start_time_us`` is the first timestamp; the default depends on ``split`` so that the scenes of
     separately exported splits never interleave in time when their infos are merged.
     """
+    if jpeg_chroma not in JPEG_CHROMA:
+        raise ValueError(f"jpeg_chroma must be one of {', '.join(JPEG_CHROMA)}, got {jpeg_chroma!r}")
     bad = [f for f in label_formats if f not in ("ragged", "compact")]
     if bad or not label_formats:
         raise ValueError(f"label_formats must name 'ragged' and/or 'compact', got {label_formats}")
@@ -172,7 +178,7 @@ def export_cam4docc(samples: Iterable[dict], cfg: Config, out_dir: str | os.Path
                 }
                 if k < t:
                     path = out / rel
-                    _write_jpeg(path, denormalise(images[k, c]), jpeg_quality)
+                    _write_jpeg(path, denormalise(images[k, c]), jpeg_quality, jpeg_chroma)
                     report["images"] += 1
                     report["bytes"]["images"] += path.stat().st_size
             scene_infos.append({
