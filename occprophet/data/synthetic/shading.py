@@ -120,7 +120,7 @@ def _box_albedo(scene: Scene, code, m_static, local, half, axis, centre_z) -> np
     px, py, pz = local
     hx, hz = half[0], half[2]
     palette = np.concatenate([scene.static_color, scene.agent_color]).astype(np.float32, copy=False)
-    out = palette[code]  # codes are static m < M, then M + agent k: one gather for both
+    out = np.take(palette, code, axis=0)  # codes are static m < M, then M + agent k: one gather for both
     is_static = code < m_static
     st = np.nonzero(is_static)[0]
     ag = np.nonzero(~is_static)[0]
@@ -129,15 +129,15 @@ def _box_albedo(scene: Scene, code, m_static, local, half, axis, centre_z) -> np
         bld = st[cls == _B_BUILDING]
         if len(bld):
             # windows on the walls: face coordinate along the wall, height above the ground
-            side = axis[bld] != 2
-            along = np.mod(np.where(axis[bld] == 0, py[bld], px[bld]), 3.0)
+            axis_b = axis[bld]
+            side = axis_b != 2
+            along = np.mod(np.where(axis_b == 0, py[bld], px[bld]), 3.0)
             zg = pz[bld] + centre_z[bld]
             mz = np.mod(zg, 3.2)
-            top = 2 * hz[bld]
             win = side & (along > 0.9) & (along < 2.2) & \
-                (mz > 1.1) & (mz < 2.5) & (zg > 1.0) & (zg < top - 0.6)
+                (mz > 1.1) & (mz < 2.5) & (zg > 1.0) & (zg < 2 * hz[bld] - 0.6)
             out[bld[win]] = np.float32([0.16, 0.2, 0.28])
-            out[bld[axis[bld] == 2]] *= 0.7  # roofs
+            out[bld[~side]] *= 0.7  # roofs
     if len(ag):
         k = code[ag] - m_static
         cls = scene.agent_class[k]
