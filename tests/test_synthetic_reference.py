@@ -70,6 +70,21 @@ def test_render_and_labels_match_reference(reference, index):
     np.testing.assert_allclose(got["flow"], ref["flow"], atol=1e-6)
 
 
+@pytest.mark.parametrize("task", ["inflated-gmo", "fine-gmo"])
+def test_sparse_instance_scan_equals_full_scan(monkeypatch, task):
+    """Paper-size grids read the instance volume through the drawn blocks only; same labels."""
+    from occprophet.data.synthetic import labels
+
+    cfg = load_config("cpu-smoke", {"data.task": task, "data.synthetic_density": 3.0})
+    seq = generate_sequence(cfg, "train", 2)
+    monkeypatch.setattr(labels, "SPARSE_SCAN_VOXELS", 0)
+    occ, flow, valid = labels.occupancy_and_flow(seq.scene, seq.tracks, cfg)
+    assert valid.any()  # the test needs agents with flow
+    np.testing.assert_array_equal(occ, seq.occupancy)
+    np.testing.assert_array_equal(flow, seq.flow)
+    np.testing.assert_array_equal(valid, seq.flow_valid)
+
+
 def write_reference() -> None:
     arrays = {f"{i}/{k}": v for i in SEQUENCES for k, v in summary(i).items()}
     REFERENCE.parent.mkdir(exist_ok=True)

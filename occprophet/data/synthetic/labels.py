@@ -316,6 +316,10 @@ def _block_instances(inst: np.ndarray, stride: int, cells: np.ndarray | None = N
     return coords, wid
 
 
+#: above this many label voxels (the paper grid has 10.5 M) instances are read from the drawn blocks
+SPARSE_SCAN_VOXELS = 1 << 20
+
+
 def _cells_of(blocks: list, shape: tuple[int, int, int]) -> np.ndarray:
     """Sorted unique flat indices of the voxels of index blocks (tuples of 3 slices)."""
     if not blocks:
@@ -377,9 +381,13 @@ def occupancy_and_flow(scene: Scene, tracks: BoxTracks, cfg: Config, ground_gso:
         drawn: list = []
         _draw_agents(occ[f], inst, boxes[:, f], tracks.instance_id, draw_fine[:, f],
                      draw_inflated[:, f], grid, task, drawn)
-        cells = _cells_of(drawn, grid.shape)
-        per_frame.append(_block_instances(inst, grid.stride, cells))
-        inst.ravel()[cells] = 0  # back to all zeros, touching only what was drawn
+        if inst.size > SPARSE_SCAN_VOXELS:  # visit only the drawn blocks, then clear just them
+            cells = _cells_of(drawn, grid.shape)
+            per_frame.append(_block_instances(inst, grid.stride, cells))
+            inst.ravel()[cells] = 0
+        else:  # small grids: one scan of the volume is cheaper than a Python pass over the blocks
+            per_frame.append(_block_instances(inst, grid.stride))
+            inst[:] = 0
     flow, flow_valid = flow_from_instances(per_frame, grid.stride, grid.feature_shape)
     return occ, flow, flow_valid
 
