@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from .scene import Scene
-from .shading import _add_noise, _box_albedo, _ground_albedo, _sky_tables
+from .shading import add_noise, box_albedo, ground_albedo, sky_tables
 
 NEAR = 0.05  # metres (camera z) below which geometry is clipped
 SKY, GROUND = -1, -2  # hit codes; boxes are 0..M-1 (static) and M + k (agent k)
@@ -295,7 +295,7 @@ def _render_views(scene: Scene, intrinsics, cam_to_ego, image_size, frames, far,
     hit_code = out["hit"].reshape(n_view, h, w)
     light = scene.light_dir.astype(np.float32)
     amb = np.float32(scene.ambient)
-    norm_cam, mix = _sky_tables(xtab, ytab)  # (N, P): ray length per unit depth, sky gradient
+    norm_cam, mix = sky_tables(xtab, ytab)  # (N, P): ray length per unit depth, sky gradient
 
     # ground: world dir z = -yn, hit at t = o_z / yn on the rows below the horizon that are
     # nearer than `far` (level rig: a row criterion), rows r0..H of every view; boxes overwrite it
@@ -310,7 +310,7 @@ def _render_views(scene: Scene, intrinsics, cam_to_ego, image_size, frames, far,
         f32 = lambda a: a.astype(np.float32)[:, None, None]  # noqa: E731
         gx = f32(origin[:, 0]) + tg * (xb * f32(right[:, 0]) + f32(fwd[:, 0]))
         gy = f32(origin[:, 1]) + tg * (xb * f32(right[:, 1]) + f32(fwd[:, 1]))
-        gcol = _ground_albedo(scene, gx.reshape(-1), gy.reshape(-1))
+        gcol = ground_albedo(scene, gx.reshape(-1), gy.reshape(-1))
         gcol *= np.float32(amb + (1 - amb) * max(float(light[2]), 0.0))
         color[:, r0:] = gcol.reshape(n_view, h - r0, w, 3)
         depth[:, r0:] = tg
@@ -342,7 +342,7 @@ def _render_views(scene: Scene, intrinsics, cam_to_ego, image_size, frames, far,
             shade_tab[:, 3 * a + sign + 1] = (amb + (1 - amb) * lam) * (1.0 - 0.06 * (np.full(n_rect, a) == 0))
     shade = shade_tab.reshape(-1)[rb * 9 + 3 * axis + sgn + 1]
     code_b = codes[gid_b]
-    albedo = _box_albedo(scene, code_b, m_static, (lpx, lpy, lpz), (ex_b, ey_b, ez_b), axis, boxes[gid_b, 2])
+    albedo = box_albedo(scene, code_b, m_static, (lpx, lpy, lpz), (ex_b, ey_b, ez_b), axis, boxes[gid_b, 2])
     flat_color = color.reshape(-1, 3)
     flat_color[ray_b] = albedo * shade[:, None]
     flat_depth = depth.reshape(-1)
@@ -362,7 +362,7 @@ def _render_views(scene: Scene, intrinsics, cam_to_ego, image_size, frames, far,
             fog = 1.0 - np.exp(-(depth[v, top:] * norm_views[view_cam[v], top:]) / fog_distance)
             color[v, top:] += (scene.sky_horizon - color[v, top:]) * fog[..., None]
     if noise and scene.noise_sigma > 0:
-        _add_noise(flat_color.reshape(-1), scene.noise_seed + 7919 * noise_offset, np.float32(scene.noise_sigma))
+        add_noise(flat_color.reshape(-1), scene.noise_seed + 7919 * noise_offset, np.float32(scene.noise_sigma))
     np.clip(color, 0.0, 1.0, out=color)
 
     # per-agent visibility statistics per frame

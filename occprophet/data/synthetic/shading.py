@@ -18,7 +18,7 @@ _A_PED, _A_CYC = AGENT_CLASSES.index("pedestrian"), AGENT_CLASSES.index("cyclist
 _SKY_CACHE: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
 
 
-def _sky_tables(xtab: np.ndarray, ytab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def sky_tables(xtab: np.ndarray, ytab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per camera pixel: ray length for unit depth (N, P) and sky gradient weight (N, P)."""
     key = xtab.tobytes() + ytab.tobytes()
     hit = _SKY_CACHE.get(key)
@@ -39,7 +39,7 @@ _NOISE_BANK: dict[str, np.ndarray] = {}
 _BANK_SIZE = 1 << 21
 
 
-def _add_noise(flat: np.ndarray, seed: int, sigma: np.float32) -> None:
+def add_noise(flat: np.ndarray, seed: int, sigma: np.float32) -> None:
     """Add N(0, sigma^2) pixel noise in place: windows of a fixed bank at offsets drawn from ``seed``."""
     bank = _NOISE_BANK.get("bank")
     if bank is None:
@@ -85,7 +85,7 @@ def _to_road_fast(road, x: np.ndarray, y: np.ndarray):
     return s, d
 
 
-def _ground_albedo(scene: Scene, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+def ground_albedo(scene: Scene, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Ground colour at world (x, y): terrain, sidewalk slabs, kerb, asphalt, lane markings."""
     road = scene.road
     x = x.astype(np.float32, copy=False)
@@ -114,7 +114,7 @@ def _ground_albedo(scene: Scene, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.take(palette, mat, axis=0) * tex[:, None]
 
 
-def _box_albedo(scene: Scene, code, m_static, local, half, axis, centre_z) -> np.ndarray:
+def box_albedo(scene: Scene, code, m_static, local, half, axis, centre_z) -> np.ndarray:
     """Albedo (n, 3) float32 of box hits: ``code`` hit codes, ``local`` (x, y, z) box-local hit
     points, ``half`` (x, y, z) half extents, ``axis`` the hit face's axis, ``centre_z`` box centres."""
     px, py, pz = local
