@@ -426,13 +426,15 @@ def cmd_mlflow_server(args: argparse.Namespace) -> int:
 def cmd_data(args: argparse.Namespace) -> int:
     cfg = load_config(args.preset, args.overrides)
     if args.data_verb == "bench":
-        from .data.synthetic import bench
-        report = bench(cfg, n=args.sequences)
+        from .data.bench import bench
+        report = bench(cfg, n=args.sequences, split=args.split)
         print(json.dumps(report) if args.json else
               "\n".join(f"{k:28s} {v}" for k, v in report.items()))
     elif args.data_verb == "synth":
         from .data.export import export_synthetic
-        out = export_synthetic(cfg, args.out, sequences=args.sequences, split=args.split)
+        out = export_synthetic(cfg, args.out, sequences=args.sequences, split=args.split,
+                               jpeg_quality=args.jpeg_quality, jpeg_chroma=args.jpeg_chroma,
+                               label_formats=tuple(args.labels), write_instance="ragged" in args.labels)
         print(json.dumps(out, indent=2, default=str) if isinstance(out, dict) else out)
     elif args.data_verb == "prepare":
         from .data.prepare import PrepareOptions, prepare
@@ -551,7 +553,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--json", action="store_true", help="print the manifest as one JSON line")
     q.set_defaults(fn=cmd_data)
     for verb, text in (("synth", "write N sequences in the Cam4DOcc on-disk layout"),
-                       ("bench", "sequences per second per worker"),
+                       ("bench", "sequences per second per worker (of the cache at data.root when set)"),
                        ("show", "pictures of sequences (cameras, labels over 7 frames, flow)")):
         q = data_sub.add_parser(verb, help=text)
         _add_config_args(q, default="cpu-demo")
@@ -562,6 +564,14 @@ def build_parser() -> argparse.ArgumentParser:
             q.add_argument("--index", type=int, nargs="+", default=[0])
         else:
             q.add_argument("--sequences", type=int, default=20)
+        if verb == "synth":
+            q.add_argument("--jpeg-quality", type=int, default=98, help="JPEG quality (default 98)")
+            q.add_argument("--jpeg-chroma", choices=["444", "420"], default="444",
+                           help="chroma subsampling; 420 (with --jpeg-quality 95) decodes ~2x faster: "
+                                "a training cache")
+            q.add_argument("--labels", nargs="+", choices=["ragged", "compact"], default=["ragged", "compact"],
+                           help="label files: Cam4DOcc's ragged npz (6.5 MB a paper-size window) and/or "
+                                "our compact one (12 kB; all a training cache needs)")
         q.add_argument("--json", action="store_true")
         q.set_defaults(fn=cmd_data)
 

@@ -89,6 +89,7 @@ def generate_sequence(cfg: Config, split: str = "train", index: int = 0, *, grou
 
 _MEAN = np.asarray(IMAGE_MEAN, np.float32)
 _STD = np.asarray(IMAGE_STD, np.float32)
+_MEAN_T, _STD_T = torch.from_numpy(_MEAN).view(3, 1, 1), torch.from_numpy(_STD).view(3, 1, 1)
 
 
 def to_sample(seq: SyntheticSequence, debug: bool = False, depth: bool = False) -> dict:
@@ -97,10 +98,14 @@ def to_sample(seq: SyntheticSequence, debug: bool = False, depth: bool = False) 
     ``depth`` adds the optional ``depth`` targets (T, N, H, W): the rendered camera-z depth in
     metres, 0 for sky (dense, unlike LiDAR).  ``debug`` adds ``depth`` and ``hit`` (T, N, H, W).
     """
-    t, n = seq.images.shape[:2]
-    images = ((seq.images - _MEAN) / _STD).transpose(0, 1, 4, 2, 3)  # (T,N,3,H,W)
+    t, n, h, w = seq.images.shape[:4]
+    # (T,N,H,W,3) -> (T,N,3,H,W), (x - mean) / std: numpy's float32 arithmetic, in place in the
+    # output tensor (a third of the time of numpy's temporaries at paper size)
+    images = torch.empty((t, n, 3, h, w), dtype=torch.float32)
+    images.copy_(torch.from_numpy(seq.images).permute(0, 1, 4, 2, 3))
+    images.sub_(_MEAN_T).div_(_STD_T)
     sample = {
-        "images": torch.from_numpy(np.ascontiguousarray(images, np.float32)),
+        "images": images,
         "intrinsics": torch.from_numpy(np.broadcast_to(seq.intrinsics, (t, n, 3, 3)).copy()),
         "cam_to_ego": torch.from_numpy(np.broadcast_to(seq.cam_to_ego, (t, n, 4, 4)).copy()),
         "img_aug": torch.eye(3).expand(t, n, 3, 3).clone(),
@@ -177,14 +182,15 @@ class SyntheticDataset(Dataset):
 
 
 def bench(cfg: Config, n: int = 20, split: str = "train", start: int = 0) -> dict:
-    """Sequences/second of one single-threaded worker making ``n`` samples (tensors included)."""
+    """Sequences/second of one single-threaded worker making ``n`` samples (tensors included);
+    the ``ms_*`` stages are wall time."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         totals = {"scene_s": 0.0, "render_s": 0.0, "labels_s": 0.0, "tensor_s": 0.0}
         ds = SyntheticDataset(cfg, split)
         ds.length = max(ds.length, start + n)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for i in range(start, start + n):
             seq = ds.sequence(i)
             t1 = time.perf_counter()
@@ -192,13 +198,16 @@ def bench(cfg: Config, n: int = 20, split: str = "train", start: int = 0) -> dic
             totals["tensor_s"] += time.perf_counter() - t1
             for k, v in seq.timings.items():
                 totals[k] += v
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     finally:
         torch.set_num_threads(threads)
     h, w = cfg.cameras.image_size
     return {
         "preset": cfg.preset, "sequences": n, "seconds": wall, "sequences_per_s": n / wall,
         "ms_per_sequence": 1e3 * wall / n,
+        # CPU time of this process: the figure to compare on a shared machine, where wall time
+        # also counts the waits for a core
+        "cpu_ms_per_sequence": 1e3 * cpu / n, "sequences_per_cpu_s": n / cpu,
         **{f"ms_{k[:-2]}": 1e3 * v / n for k, v in totals.items()},
         "image_size": (h, w), "cameras": cfg.cameras.num_cameras,
         "observed_frames": cfg.model.past_frames, "label_shape": tuple(cfg.grid.label_shape),
