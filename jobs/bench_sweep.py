@@ -15,6 +15,7 @@ MLflow, profiling, shutdown).
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -41,6 +42,8 @@ def main() -> int:
 
     root = Path(args.out or tempfile.mkdtemp(prefix="bench_sweep_"))
     root.mkdir(parents=True, exist_ok=True)
+    # a cold profile cache (a first sweep); the embedded Ray's workers inherit it
+    os.environ.setdefault("OCCPROPHET_CACHE_DIR", str(root / "cache"))
     uri = f"sqlite:///{root.resolve() / 'mlflow.db'}"
     start_local_ray(args.cpus, resources={"MOCK_GPU": args.cpus}, log_to_driver=False)
     ray_up = time.time()
