@@ -581,8 +581,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except RuntimeError as err:  # CheckpointError, TrackingError: say what, not a traceback
         from .tracking import TrackingError
+        from .train.failures import PermanentTrainingError
         from .train.runner import CheckpointError
-        if isinstance(err, (CheckpointError, TrackingError)):
+        if isinstance(err, (CheckpointError, TrackingError, PermanentTrainingError)):
             print(f"occprophet: error: {err}", file=sys.stderr)
             return 2
         raise

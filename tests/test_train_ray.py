@@ -14,6 +14,7 @@ import ray
 from mlflow import MlflowClient
 
 from occprophet.config import load_config
+from occprophet.train.failures import PermanentTrainingError
 from occprophet.train.service import RunSpec, run_training, start_local_ray
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-b")]  # see pyproject: one Ray cluster per group
@@ -107,6 +108,20 @@ def test_killed_worker_restarts_from_checkpoint_and_matches(reference, store, cl
     run = MlflowClient(uri).get_run(outcome["mlflow_run_id"])
     assert int(run.data.tags["occprophet.starts"]) >= 2  # the same MLflow run, re-opened
     assert int(run.data.tags["occprophet.resumed_from_step"]) >= 2  # from the checkpoint
+
+
+def test_incompatible_checkpoint_fails_once_without_restarts(reference, store):
+    """A worker error no restart can cure (resuming weights of another architecture) ends the run
+    on the first attempt, with the worker's own message, though max_failures allows restarts."""
+    root, uri = store
+    cfg = load_config("cpu-smoke", {**OVERRIDES, "model.voxel_channels": 16})
+    spec = RunSpec(name="reference", workers=1, storage=str(root / "ray"), tracking_uri=uri,
+                   max_failures=3)
+    with pytest.raises(PermanentTrainingError, match=r"^training worker 0: CheckpointError: "
+                       r"checkpoint .* was made with a different architecture"):
+        run_training(cfg, spec)
+    log = (Path(reference["storage"]) / "checkpoint_manager_snapshot.json").read_text()
+    assert "checkpoint_step=0000006" in log  # the reference run's checkpoints are untouched
 
 
 def test_stopped_run_resumes_with_same_name(reference, store, cluster, tmp_path):

@@ -25,6 +25,8 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..tracking import PARENT_TAG, RunTracker, check_tracking, find_runs, resolve_tracking_uri
+from ..train.failures import fit
+from ..train.preflight import check_data
 from ..train.service import (MOCK_GPU, RunSpec, build_trainer, format_resources, init_ray,
                              worker_resources)
 from .spec import SweepPlan, SweepSpecError
@@ -115,7 +117,7 @@ def run_trial(config: dict[str, Any], runtime: _Runtime) -> None:
         "name": name, "parent_run_id": runtime.parent_run_id,
         "tags": {**runtime.run.tags, **tags}})
     trainer = build_trainer(cfg, spec, callbacks=[_validation_report_callback(plan.spec.metric)])
-    result = trainer.fit()
+    result = fit(trainer)
     if result.error is not None:  # Train V2 usually raises; be explicit when it does not
         raise result.error
 
@@ -173,6 +175,12 @@ def fitting_trials(need: dict[str, float], available: dict[str, float]) -> int:
     return int(min(math.floor(available.get(k, 0.0) / v + 1e-9) for k, v in need.items() if v > 0))
 
 
+def _variant_configs(plan: SweepPlan) -> list:
+    """Every grid row's config at the first seed (a searched sweep: its base config)."""
+    variants = [v.name for v in plan.trial_variants] if plan.spec.is_grid else [None]
+    return [plan.trial_config(variant, plan.trial_seeds[0]) for variant in variants]
+
+
 def _validations(cfg, workers: int) -> int:
     """Validation points of a trial's budget (ASHA's max_t)."""
     from ..train.runner import schedule_steps
@@ -196,6 +204,8 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
     spec = plan.spec
     name = settings.name or plan.default_name()
     uri = resolve_tracking_uri(settings.tracking_uri)
+    for cfg in _variant_configs(plan):  # on the driver, before Ray starts
+        check_data(cfg)
     check_tracking(uri)
     storage = str(Path(settings.storage).expanduser().resolve()) if "://" not in settings.storage \
         else settings.storage

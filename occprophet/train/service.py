@@ -133,6 +133,7 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None):
     from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
 
+    from .failures import StopOnPermanentError
     from .loop import train_loop_per_worker
     from .runner import SCORE_METRIC
 
@@ -156,7 +157,7 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None):
             checkpoint_config=CheckpointConfig(num_to_keep=cfg.train.keep_checkpoints,
                                                checkpoint_score_attribute=SCORE_METRIC,
                                                checkpoint_score_order="max"),
-            callbacks=list(callbacks or []),
+            callbacks=[StopOnPermanentError(), *(callbacks or [])],
             worker_runtime_env={"env_vars": env}),
     )
 
@@ -165,11 +166,15 @@ def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
     """Train ``cfg`` as ``spec`` says and return a summary (also printed by the CLI)."""
     spec = spec.model_copy(update={"tracking_uri": resolve_tracking_uri(spec.tracking_uri),
                                    "name": spec.name or default_run_name(cfg)})
+    from .failures import fit
+    from .preflight import check_data
+
+    check_data(cfg)  # on the driver, not in every worker after Ray started
     check_tracking(spec.tracking_uri)  # fail now, not after an hour of training
     init_ray(spec.address, mock_gpus=math.ceil(spec.workers * spec.gpus_per_worker) if spec.mock_gpu else 0)
     spec = spec.model_copy(update={"tags": {**driver_tags(), **spec.tags}})
     start = time.perf_counter()
-    result = build_trainer(cfg, spec).fit()
+    result = fit(build_trainer(cfg, spec))
     wall = time.perf_counter() - start
     metrics = dict(result.metrics or {})
     from .runner import SCORE_METRIC
