@@ -235,6 +235,8 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--experiment", default="occprophet", help="MLflow experiment")
     p.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS or local)")
     p.add_argument("--max-failures", type=int, default=3, help="worker restarts from checkpoint")
+    p.add_argument("--verbose", action="store_true",
+                   help="also show Ray Train's INFO logs (a line per reported result)")
     length = p.add_mutually_exclusive_group()
     length.add_argument("--max-steps", type=int, default=None)
     length.add_argument("--epochs", type=int, default=None)
@@ -247,7 +249,7 @@ def _run_spec(args: argparse.Namespace):
                    gpus_per_worker=args.gpus_per_worker, mock_gpu=args.mock_gpu,
                    placement_strategy=args.placement_strategy, storage=args.storage,
                    tracking_uri=args.mlflow_uri, experiment=args.experiment, address=args.address,
-                   max_failures=args.max_failures)
+                   max_failures=args.max_failures, verbose=args.verbose)
 
 
 def _train_overrides(args: argparse.Namespace) -> list[str]:
@@ -281,7 +283,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         experiment=args.experiment, address=args.address, max_concurrent=args.max_concurrent,
         resume=args.resume, workers=args.workers, cpus_per_worker=args.cpus_per_worker,
         gpus_per_worker=args.gpus_per_worker, mock_gpu=args.mock_gpu,
-        max_failures=args.max_failures)
+        max_failures=args.max_failures, verbose=args.verbose)
     plan.check()
     if args.print_plan:
         print(json.dumps(_sweep_plan_rows(plan), indent=2))

@@ -58,6 +58,7 @@ class SweepSettings(BaseModel):
     mock_gpu: bool = False
     max_failures: int = Field(3, ge=0)  # per trial: worker restarts from its checkpoint
     system_metrics: bool = True
+    verbose: bool = False  # Ray Train's INFO logs on the console too (see RunSpec.verbose)
 
 
 class _Runtime(BaseModel):
@@ -227,7 +228,7 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
         else settings.gpus_per_worker,
         mock_gpu=settings.mock_gpu, storage=f"{experiment_dir}/train_runs", tracking_uri=uri,
         experiment=settings.experiment, max_failures=settings.max_failures,
-        system_metrics=settings.system_metrics)
+        system_metrics=settings.system_metrics, verbose=settings.verbose)
     need = trial_resources(run, res.driver_cpus)
     combos = len(plan.trial_variants) * len(plan.trial_seeds) if spec.is_grid else plan.num_samples
     mock = math.ceil(need.get(MOCK_GPU, 0) * combos) if settings.mock_gpu else 0

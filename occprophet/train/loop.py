@@ -7,6 +7,7 @@ every rank takes part in DDP, validation merging and ``ray.train.report``.
 
 from __future__ import annotations
 
+import logging
 import sys
 import tempfile
 import time
@@ -24,7 +25,27 @@ from .service import format_resources
 
 
 def train_loop_per_worker(config: dict[str, Any]) -> None:
+    if not config["run"].get("verbose"):
+        quiet_ray_train_reports()
     WorkerLoop(config).run()
+
+
+class _DropReportLines(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Reporting training result")
+
+
+def quiet_ray_train_reports() -> None:
+    """Keep Ray Train's ``Reporting training result N: TrainingReport(<all metrics>)`` INFO line
+    (one per ``ray.train.report``, on every rank) off this worker's console.
+
+    Ray logs it on a logger named after its source file, outside ``ray.train``, so
+    ``LoggingConfig(log_level)`` does not reach it; a filter on the console handlers does (the
+    Ray Train log files keep it).
+    """
+    for handler in logging.getLogger().handlers:
+        if isinstance(handler, logging.StreamHandler) and not isinstance(handler, logging.FileHandler):
+            handler.addFilter(_DropReportLines())
 
 
 class WorkerLoop:

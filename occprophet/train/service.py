@@ -51,6 +51,7 @@ class RunSpec(BaseModel):
     log_profile: bool = True
     system_metrics: bool = True  # MLflow system metrics (CPU, memory, GPU with pynvml)
     tags: dict[str, str] = Field(default_factory=dict)  # extra MLflow tags of the run
+    verbose: bool = False  # Ray Train's INFO logs (one line per report) on the console too
 
 
 def driver_tags() -> dict[str, str]:
@@ -130,7 +131,7 @@ def format_resources(resources: dict[str, float]) -> str:
 
 def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None):
     """The ``TorchTrainer`` for a run; sweeps build one per trial with Tune's report callback."""
-    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
+    from ray.train import CheckpointConfig, FailureConfig, LoggingConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
 
     from .failures import StopOnPermanentError
@@ -158,6 +159,7 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None):
                                                checkpoint_score_attribute=SCORE_METRIC,
                                                checkpoint_score_order="max"),
             callbacks=[StopOnPermanentError(), *(callbacks or [])],
+            logging_config=LoggingConfig(log_level="INFO" if spec.verbose else "WARNING"),
             worker_runtime_env={"env_vars": env}),
     )
 
