@@ -399,16 +399,20 @@ def _download_best_checkpoint(args: argparse.Namespace) -> str:
 
 
 def cmd_mlflow_ui(args: argparse.Namespace) -> int:
-    import subprocess
+    from .tracking import (check_port_free, existing_experiment_id, mlflow_ui_command,
+                           mlflow_ui_url, resolve_tracking_uri, serve_ui)
 
-    from .tracking import mlflow_ui_command, resolve_tracking_uri
-
-    command = mlflow_ui_command(resolve_tracking_uri(args.mlflow_uri), host=args.host, port=args.port)
+    uri = resolve_tracking_uri(args.mlflow_uri)
+    command = mlflow_ui_command(uri, host=args.host, port=args.port)
+    url = mlflow_ui_url(args.host, args.port, existing_experiment_id(uri))
     _log("$ " + " ".join(command))
     if args.print_only:
         print(" ".join(command))
+        _log(f"then open {url}")
         return 0
-    return subprocess.call(command)
+    check_port_free(args.host, args.port)
+    _log(f"starting the MLflow UI on {args.host}:{args.port} (it answers after it loaded the store)")
+    return serve_ui(command, args.host, args.port, url, log=lambda msg: print(msg, flush=True))
 
 
 def cmd_mlflow_server(args: argparse.Namespace) -> int:

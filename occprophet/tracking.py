@@ -87,7 +87,8 @@ _MAX_PARAM_LENGTH = 6000
 __all__ = [
     "TrackingError", "ConfigMismatchError", "RunTracker", "resolve_tracking_uri",
     "check_tracking", "find_runs", "latest_run_by_name", "mlflow_ui_command", "variant_of",
-    "default_tags", "sqlite_path",
+    "default_tags", "sqlite_path", "mlflow_ui_url", "existing_experiment_id", "check_port_free",
+    "serve_ui",
 ]
 
 
@@ -420,6 +421,78 @@ def mlflow_ui_command(uri: str | None = None, host: str = "127.0.0.1", port: int
     if artifacts_destination is not None:
         cmd += ["--artifacts-destination", str(artifacts_destination)]
     return cmd
+
+
+#: the MLflow UI's model-training view (its default is the GenAI view, which lists our runs
+#: under "Evaluations"); the experiment tag ``mlflow.experimentKind`` does not switch it
+UI_VIEW_QUERY = "workflowType=machine_learning"
+
+
+def ui_address(host: str, port: int) -> str:
+    """``http://host:port`` of a dashboard bound to ``host`` (every interface: via loopback)."""
+    return f"http://{'127.0.0.1' if host in ('0.0.0.0', '::', '') else host}:{port}"
+
+
+def mlflow_ui_url(host: str, port: int, experiment_id: str | None = None) -> str:
+    """The dashboard's address in the model-training view, on ``experiment_id``'s runs if given."""
+    page = f"experiments/{experiment_id}" if experiment_id else "experiments"
+    return f"{ui_address(host, port)}/#/{page}?{UI_VIEW_QUERY}"
+
+
+def existing_experiment_id(uri: str, experiment: str = DEFAULT_EXPERIMENT) -> str | None:
+    """The id of ``experiment`` in the store, or None (a missing sqlite file is not created)."""
+    db = sqlite_path(uri)
+    if db is not None and not db.exists():
+        return None
+    from mlflow import MlflowClient
+    try:
+        exp = MlflowClient(uri).get_experiment_by_name(experiment)
+    except Exception:  # noqa: BLE001 - the UI opens on the experiment list instead
+        return None
+    return exp.experiment_id if exp is not None else None
+
+
+def check_port_free(host: str, port: int) -> None:
+    """:class:`TrackingError` (one line) if something already listens on ``host:port``."""
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # TIME_WAIT is not busy
+        try:
+            probe.bind((host, port))
+        except OSError as err:
+            raise TrackingError(
+                f"port {port} on {host} is in use ({err.strerror or err}): another `occprophet "
+                f"mlflow-ui` may already serve it (open {mlflow_ui_url(host, port)}), or pass "
+                "--port N") from None
+
+
+def serve_ui(command: list[str], host: str, port: int, url: str, log: Callable[[str], None],
+             timeout_s: float = 180.0) -> int:
+    """Run the dashboard ``command`` until it exits or Ctrl-C; say ``url`` once it answers.
+
+    The server prints its own "running" line well before it answers (it loads the store first),
+    so readiness is its ``/health`` answering 200, not its output.
+    """
+    health_url = f"{ui_address(host, port)}/health"
+    process = subprocess.Popen(command)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while process.poll() is None:
+            try:
+                if _http_get(health_url, 2.0, {}) == 200:
+                    log(f"MLflow UI ready: {url}")
+                    break
+            except (urllib.error.URLError, OSError):
+                pass
+            if time.monotonic() > deadline:
+                log(f"warning: the MLflow UI did not answer {health_url} within {timeout_s:g} s; "
+                    f"still waiting for it (then open {url})")
+                deadline = math.inf
+            time.sleep(0.5)
+        return process.wait()
+    except KeyboardInterrupt:
+        process.terminate()
+        process.wait(timeout=30)
+        return 130
 
 
 # --------------------------------------------------------------------------------- tracker

@@ -23,7 +23,8 @@ from mlflow import MlflowClient
 from occprophet.config import Config, load_config
 from occprophet.tracking import (
     ConfigMismatchError, RunTracker, TrackingError, check_tracking, find_runs, latest_run_by_name,
-    mlflow_ui_command, resolve_tracking_uri, sqlite_path, variant_of,
+    existing_experiment_id, mlflow_ui_command, mlflow_ui_url, resolve_tracking_uri, sqlite_path,
+    variant_of,
 )
 from occprophet.viz import bev_classes, curve_figure, error_map, forecast_figure, save_figure
 
@@ -157,6 +158,32 @@ def test_mlflow_ui_command_is_loopback(tmp_path):
     assert cmd[cmd.index("--host") + 1] == "127.0.0.1" and cmd[cmd.index("--port") + 1] == "5055"
     with pytest.raises(TrackingError):
         mlflow_ui_command("http://127.0.0.1:5000")
+
+
+def test_mlflow_ui_url_opens_the_model_training_view(uri):
+    assert mlflow_ui_url("127.0.0.1", 5055) == \
+        "http://127.0.0.1:5055/#/experiments?workflowType=machine_learning"
+    _tracker(uri).start("ui", None)
+    experiment_id = existing_experiment_id(uri, EXPERIMENT)
+    assert mlflow_ui_url("0.0.0.0", 5000, experiment_id) == \
+        f"http://127.0.0.1:5000/#/experiments/{experiment_id}?workflowType=machine_learning"
+
+
+def test_mlflow_ui_on_a_busy_port_says_so_in_one_line(tmp_path):
+    import subprocess
+    import sys
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        done = subprocess.run([sys.executable, "-m", "occprophet.cli", "mlflow-ui", "--mlflow-uri",
+                               f"sqlite:///{tmp_path}/mlflow.db", "--port", str(port)],
+                              capture_output=True, text=True, timeout=120)
+    assert done.returncode == 2
+    assert done.stderr.strip().splitlines()[-1].startswith(
+        f"occprophet: error: port {port} on 127.0.0.1 is in use")
+    assert not (tmp_path / "mlflow.db").exists()  # nothing started, nothing created
 
 
 # ------------------------------------------------------------------------------------- runs
