@@ -1,5 +1,8 @@
 """``occprophet <verb>``: every verb is a thin wiring of library functions.
 
+The ``--help`` texts are the user's manual of each verb: every flag says what it does and
+shows its default.
+
 Verbs: ``presets``, ``config``, ``profile`` (params / MACs / FLOPs, measured latency and
 memory), ``train`` (Ray Train + MLflow), ``evaluate`` (model or baseline, metric JSON),
 ``data synth|bench|show`` (the synthetic world), ``mlflow-ui`` (the dashboard on loopback),
@@ -16,12 +19,56 @@ import yaml
 
 from .config import ConfigError, list_presets, load_config, preset_description
 
+PRODUCT = """OccProphet: camera-only 4D occupancy forecasting (the OccProphet paper, in plain PyTorch).
+Train it distributed on Ray Train, sweep it on Ray Tune, track every run in MLflow, and compare
+it with the static-world baselines, on CPUs or GPUs."""
+EPILOG = """first steps:
+  occprophet demo                     profile, train cpu-demo (~15 min on 2 CPU cores), compare
+  occprophet presets                  the named configurations
+  occprophet config --preset cpu-demo what `train` runs by default, as YAML
+  occprophet train --help             every flag of a verb, with its default
+  occprophet mlflow-ui                the dashboard of the runs (sqlite:///./mlflow.db)
+
+The default preset: config cpu-smoke, profile paper-nuscenes, train / evaluate / data / demo
+cpu-demo (each verb's --help shows it)."""
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the epilog's lines; appends ``(default: X)`` to every flag that has a default."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if "%(default)" in text or "(default" in text or not action.option_strings or \
+                default is None or default is False or default == [] or default == argparse.SUPPRESS:
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+class _Parser(argparse.ArgumentParser):
+    """Every verb's parser: its defaults shown; an unknown flag is reported with its usage."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", _HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
+def _verb(sub, name: str, text: str, **kwargs) -> argparse.ArgumentParser:
+    """A verb: ``text`` in the verb list and atop its own --help; errors show its own usage."""
+    p = sub.add_parser(name, help=text, description=text, **kwargs)
+    p.set_defaults(verb_parser=p)
+    return p
+
+
 #: the paper's complexity figures, printed next to ours (params M, MACs G)
 PAPER_COMPLEXITY = {
     "paper-nuscenes": (82.0, 1985.0),
     "paper-r18 (linear forecaster = paper E4A row)": (67.0, 1737.0),
     "ocfnet-nuscenes": (370.0, 6434.0),
 }
+
+
+MLFLOW_URI_HELP = "tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///<cwd>/mlflow.db)"
 
 
 def _add_config_args(p: argparse.ArgumentParser, default: str = "cpu-smoke") -> None:
@@ -221,9 +268,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=None,
-                   help="Ray Train workers (DDP processes); train: 1, demo: up to 2")
-    p.add_argument("--cpus-per-worker", type=float, default=1)
-    p.add_argument("--gpus-per-worker", type=float, default=0)
+                   help="Ray Train workers (DDP processes) (default: train 1, demo up to 2, sweep "
+                   "the spec's)")
+    p.add_argument("--cpus-per-worker", type=float, default=1,
+                   help="CPUs Ray reserves per worker, also its torch threads (default: 1; sweep: "
+                   "the spec's)")
+    p.add_argument("--gpus-per-worker", type=float, default=0, help="GPUs per worker, 0: train on CPU (default: 0; "
+                   "sweep: the spec's)")
     p.add_argument("--mock-gpu", action="store_true",
                    help="request GPUs as the MOCK_GPU resource and train on CPU (CI, scheduling tests)")
     p.add_argument("--placement-strategy", default="PACK",
@@ -231,15 +282,17 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
                    help="how the workers spread over nodes (STRICT_SPREAD: one per node)")
     p.add_argument("--storage", default="outputs/ray", help="checkpoint root (shared by all nodes)")
     p.add_argument("--name", default=None, help="run name; same storage + name resumes")
-    p.add_argument("--mlflow-uri", default=None, help="tracking URI (default sqlite:///<cwd>/mlflow.db)")
+    p.add_argument("--mlflow-uri", default=None, help=MLFLOW_URI_HELP)
     p.add_argument("--experiment", default="occprophet", help="MLflow experiment")
     p.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS or local)")
     p.add_argument("--max-failures", type=int, default=3, help="worker restarts from checkpoint")
     p.add_argument("--verbose", action="store_true",
                    help="also show Ray Train's INFO logs (a line per reported result)")
     length = p.add_mutually_exclusive_group()
-    length.add_argument("--max-steps", type=int, default=None)
-    length.add_argument("--epochs", type=int, default=None)
+    length.add_argument("--max-steps", type=int, default=None,
+                        help="optimizer steps to train (default: the preset's schedule)")
+    length.add_argument("--epochs", type=int, default=None,
+                        help="epochs to train instead of --max-steps (default: the preset's)")
 
 
 def _run_spec(args: argparse.Namespace):
@@ -449,17 +502,17 @@ def cmd_data(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="occprophet", description=__doc__.split("\n")[0])
-    sub = parser.add_subparsers(dest="verb", required=True)
+    parser = _Parser(prog="occprophet", description=PRODUCT, epilog=EPILOG)
+    sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
 
-    p = sub.add_parser("presets", help="list the named configurations")
+    p = _verb(sub, "presets", "list the named configurations")
     p.set_defaults(fn=cmd_presets)
 
-    p = sub.add_parser("config", help="print a resolved configuration as YAML")
+    p = _verb(sub, "config", "print a resolved configuration as YAML (default preset cpu-smoke; --preset cpu-demo shows what train runs)")
     _add_config_args(p)
     p.set_defaults(fn=cmd_config)
 
-    p = sub.add_parser("profile", help="params, MACs/FLOPs per component; --measure for latency")
+    p = _verb(sub, "profile", "params, MACs/FLOPs per component; --measure for latency (default preset paper-nuscenes)")
     _add_config_args(p, default="paper-nuscenes")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--compact", action="store_true", help="with --json: one line")
@@ -472,13 +525,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--forward-only", action="store_true", help="skip the train-step measurement")
     p.set_defaults(fn=cmd_profile)
 
-    p = sub.add_parser("train", help="train on Ray Train (DDP), tracked in MLflow")
+    p = _verb(sub, "train", "train on Ray Train (DDP), tracked in MLflow (default preset cpu-demo)")
     _add_config_args(p, default="cpu-demo")
     _add_run_args(p)
     p.add_argument("--json", action="store_true", help="also print the summary as JSON")
     p.set_defaults(fn=cmd_train)
 
-    p = sub.add_parser("sweep", help="a Ray Tune sweep of a tune_spaces/*.yaml table, in MLflow")
+    p = _verb(sub, "sweep", "a Ray Tune sweep of a tune_spaces/*.yaml table, in MLflow (the spec names its preset)")
     p.add_argument("spec", help="sweep spec, e.g. tune_spaces/components.yaml")
     p.add_argument("--preset", default=None, help="replace the spec's preset (e.g. cpu-demo; the "
                    "preset then keeps its own schedule)")
@@ -499,68 +552,69 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="also print the summary as JSON")
     p.set_defaults(fn=cmd_sweep)
 
-    p = sub.add_parser("report", help="rebuild a sweep's table (markdown, CSV, plot) from MLflow")
+    p = _verb(sub, "report", "rebuild a sweep's table (markdown, CSV, plot) from MLflow")
     p.add_argument("--sweep-run", required=True, help="the sweep's MLflow parent run id")
-    p.add_argument("--mlflow-uri", default=None)
+    p.add_argument("--mlflow-uri", default=None, help=MLFLOW_URI_HELP)
     p.add_argument("--out", default=None, help="directory (default ./sweep-report-<sweep>)")
     p.add_argument("--log-mlflow", action="store_true", help="also log the table to the parent run")
     p.set_defaults(fn=cmd_report)
 
-    p = sub.add_parser("evaluate", help="metric JSON of a checkpoint, an MLflow run or a baseline")
+    p = _verb(sub, "evaluate", "metrics of a checkpoint, an MLflow run or a baseline (default preset cpu-demo)")
     _add_config_args(p, default="cpu-demo")
     source = p.add_mutually_exclusive_group()
     source.add_argument("--checkpoint", help="checkpoint directory (full or weights-only)")
     source.add_argument("--run-id", help="MLflow run id: evaluates its best_checkpoint artifact")
     p.add_argument("--baseline", default=None, help="all-free, static-world, oracle-static-world, "
-                   "constant-velocity; static-world alone copies the ground-truth present, with "
-                   "--checkpoint / --run-id the model's own present (no other baseline takes a model)")
-    p.add_argument("--split", default="val", choices=["train", "val"])
+                   "constant-velocity; static-world alone is oracle-static-world (the ground-truth "
+                   "present copied forward), with --checkpoint / --run-id it copies the model's own "
+                   "present (static-world-own-present; no other baseline takes a model)")
+    p.add_argument("--split", default="val", choices=["train", "val"], help="split to score")
     p.add_argument("--limit", type=int, default=None, help="first N sequences only")
-    p.add_argument("--device", default=None)
-    p.add_argument("--mlflow-uri", default=None)
+    p.add_argument("--device", default=None, help="torch device (default: cpu)")
+    p.add_argument("--mlflow-uri", default=None, help=MLFLOW_URI_HELP)
     p.add_argument("--log-mlflow", action="store_true", help="with --run-id: log the metrics to it")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(fn=cmd_evaluate)
 
-    p = sub.add_parser("data", help="the synthetic world: synth (write Cam4DOcc layout), bench, show")
+    p = _verb(sub, "data", "the synthetic world: synth (write Cam4DOcc layout), bench, show")
     data_sub = p.add_subparsers(dest="data_verb", required=True)
     for verb, text in (("synth", "write N sequences in the Cam4DOcc on-disk layout"),
                        ("bench", "sequences per second per worker"),
                        ("show", "pictures of sequences (cameras, labels over 7 frames, flow)")):
-        q = data_sub.add_parser(verb, help=text)
+        q = _verb(data_sub, verb, text)
         _add_config_args(q, default="cpu-demo")
-        q.add_argument("--split", default="train", choices=["train", "val"])
+        q.add_argument("--split", default="train", choices=["train", "val"], help="which split")
         if verb in ("synth", "show"):
             q.add_argument("--out", required=True, help="output directory")
         if verb == "show":
-            q.add_argument("--index", type=int, nargs="+", default=[0])
+            q.add_argument("--index", type=int, nargs="+", default=[0], help="sequence indices to draw")
         else:
-            q.add_argument("--sequences", type=int, default=20)
-        q.add_argument("--json", action="store_true")
+            q.add_argument("--sequences", type=int, default=20, help="sequences to write / time")
+        q.add_argument("--json", action="store_true", help="print the result as JSON")
         q.set_defaults(fn=cmd_data)
 
-    p = sub.add_parser("mlflow-ui", help="open the MLflow dashboard on loopback")
-    p.add_argument("--mlflow-uri", default=None)
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=5000)
+    p = _verb(sub, "mlflow-ui", "serve the MLflow dashboard on loopback, in its model-training view")
+    p.add_argument("--mlflow-uri", default=None, help=MLFLOW_URI_HELP)
+    p.add_argument("--host", default="127.0.0.1", help="bind address (0.0.0.0: every interface)")
+    p.add_argument("--port", type=int, default=5000, help="port of the dashboard")
     p.add_argument("--print-only", action="store_true", help="print the command, do not run it")
     p.set_defaults(fn=cmd_mlflow_ui)
 
-    p = sub.add_parser("mlflow-server", help="team MLflow server: database backend store, "
-                       "artifacts served through it")
+    p = _verb(sub, "mlflow-server", "team MLflow server: database backend store, "
+              "artifacts served through it")
     p.add_argument("--backend-store-uri", default=None,
                    help="SQLAlchemy URI, e.g. postgresql://USER:PASSWORD@HOST:5432/DB "
                    "(default: $MLFLOW_BACKEND_STORE_URI)")
     p.add_argument("--artifacts-destination", default="./mlartifacts",
                    help="artifact store the server proxies: a directory or s3://bucket/prefix")
     p.add_argument("--host", default="127.0.0.1", help="bind address (0.0.0.0: every interface)")
-    p.add_argument("--port", type=int, default=5000)
+    p.add_argument("--port", type=int, default=5000, help="port of the server")
     p.add_argument("--workers", type=int, default=None, help="server processes (MLflow default: 4)")
     p.add_argument("--print-only", action="store_true",
                    help="print the command (password hidden); check and start nothing")
     p.set_defaults(fn=cmd_mlflow_server)
 
-    p = sub.add_parser("demo", help="quickstart main job: profile, train cpu-demo, compare baselines")
+    p = _verb(sub, "demo", "quickstart main job: profile, train cpu-demo, compare baselines")
     _add_config_args(p, default="cpu-demo")
     _add_run_args(p)
     p.add_argument("--minutes", type=float, default=None,
@@ -572,7 +626,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # say it with the verb's usage, not the top-level one
+        getattr(args, "verb_parser", parser).error(f"unrecognized arguments: {' '.join(unknown)}")
     args.preset_given = "--preset" in argv
     try:
         return args.fn(args)
