@@ -49,8 +49,9 @@ import urllib.error
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .tracking import (TrackingError, _auth_headers, _first_line, _http_get, _is_http,
-                       check_tracking, mlflow_ui_command, resolve_tracking_uri, sqlite_path)
+from .tracking import (TrackingError, check_tracking, first_line, mlflow_ui_command,
+                       resolve_tracking_uri, sqlite_path)
+from .tracking.uri import auth_headers, http_get, is_http
 
 __all__ = ["BackendStoreError", "ServerCommand", "normalize_backend_uri", "redact_uri",
            "check_backend_store", "server_command", "run_server", "wait_healthy"]
@@ -81,7 +82,7 @@ def _url(uri: str):
         # the URI may hold a password: name only its scheme
         scheme = uri.split(":", 1)[0] if ":" in uri else "(none)"
         raise BackendStoreError(f"backend store URI (scheme {scheme!r}) is not a SQLAlchemy URL: "
-                                f"{_first_line(err).split(':')[0]}; expected e.g. "
+                                f"{first_line(err).split(':')[0]}; expected e.g. "
                                 "postgresql://USER:PASSWORD@HOST:5432/DATABASE", "other") from None
 
 
@@ -102,7 +103,7 @@ def normalize_backend_uri(uri: str) -> str:
     uri = str(uri).strip()
     if uri.lower().startswith("postgres://"):  # Heroku-style alias SQLAlchemy rejects
         uri = "postgresql://" + uri[len("postgres://"):]
-    if _is_http(uri):
+    if is_http(uri):
         raise TrackingError(f"{redact_uri(uri)} is a tracking server, not a backend store: give a "
                             "database URI such as postgresql://USER:PASSWORD@HOST:5432/DATABASE")
     uri = resolve_tracking_uri(uri)  # file stores rejected with advice, sqlite made absolute
@@ -211,14 +212,14 @@ def _check_sqlalchemy(uri: str, timeout_s: float) -> None:
     try:
         engine = sqlalchemy.create_engine(url)
     except Exception as err:  # noqa: BLE001 - e.g. a missing driver module
-        raise BackendStoreError(f"{where}: {type(err).__name__}: {_scrub(_first_line(err), url.password)}",
+        raise BackendStoreError(f"{where}: {type(err).__name__}: {_scrub(first_line(err), url.password)}",
                                 "driver") from None
     try:
         with engine.connect():
             pass
     except Exception as err:  # noqa: BLE001
         raise BackendStoreError(f"{where}: cannot connect: "
-                                f"{_scrub(_first_line(err), url.password)}", "other") from None
+                                f"{_scrub(first_line(err), url.password)}", "other") from None
     finally:
         engine.dispose()
 
@@ -340,7 +341,7 @@ def wait_healthy(url: str, timeout_s: float = 60.0, proc=None, api: bool = True)
             raise TrackingError(f"MLflow server for {url} exited with code {proc.returncode} "
                                 "before it became healthy")
         try:
-            if _http_get(url + "/health", 5.0, _auth_headers()) == 200:
+            if http_get(url + "/health", 5.0, auth_headers()) == 200:
                 break
         except (urllib.error.URLError, OSError) as err:
             last = str(getattr(err, "reason", err))

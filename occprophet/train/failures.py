@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from ray.train import ControllerError, UserCallback
 
-from ..tracking import ConfigMismatchError
+from ..tracking import ConfigMismatchError, first_line
 from .runner import CheckpointError
 
 #: errors raised the same way on every attempt: missing data (``FileNotFoundError``), bad data,
@@ -34,11 +34,6 @@ def is_permanent(error: BaseException) -> bool:
     return isinstance(worker_cause(error), PERMANENT_ERRORS)
 
 
-def _first_line(err: BaseException) -> str:
-    text = str(err).strip()
-    return text.splitlines()[0][:500] if text else type(err).__name__
-
-
 class StopOnPermanentError(UserCallback):
     """Ends the run without a restart when a worker's error is permanent (``PERMANENT_ERRORS``).
 
@@ -51,7 +46,7 @@ class StopOnPermanentError(UserCallback):
             if is_permanent(error):
                 cause = worker_cause(error)
                 raise ControllerError(PermanentTrainingError(
-                    f"training worker {rank}: {type(cause).__name__}: {_first_line(cause)} "
+                    f"training worker {rank}: {type(cause).__name__}: {first_line(cause)} "
                     "(not retried: a restart cannot cure it)"))
 
 

@@ -20,7 +20,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..config import Config
-from ..tracking import _first_line, check_tracking, latest_run_by_name, resolve_tracking_uri
+from ..tracking import check_tracking, first_line, latest_run_by_name, ray_tags, resolve_tracking_uri
 
 #: quiet, deterministic Ray defaults for our processes (users can override in the environment)
 RAY_ENV_DEFAULTS = {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_USAGE_STATS_ENABLED": "0",
@@ -52,20 +52,6 @@ class RunSpec(BaseModel):
     system_metrics: bool = True  # MLflow system metrics (CPU, memory, GPU with pynvml)
     tags: dict[str, str] = Field(default_factory=dict)  # extra MLflow tags of the run
     verbose: bool = False  # Ray Train's INFO logs (one line per report) on the console too
-
-
-def driver_tags() -> dict[str, str]:
-    """Ray job id and job submission id of this driver (workers cannot see the latter)."""
-    import ray
-
-    tags = {"ray_job_id": ray.get_runtime_context().get_job_id()}
-    try:
-        metadata = json.loads(os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR", "{}")).get("metadata", {})
-    except ValueError:
-        metadata = {}
-    if metadata.get("job_submission_id"):
-        tags["ray_submission_id"] = metadata["job_submission_id"]
-    return tags
 
 
 def default_run_name(cfg: Config) -> str:
@@ -174,7 +160,8 @@ def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
     check_data(cfg)  # on the driver, not in every worker after Ray started
     check_tracking(spec.tracking_uri)  # fail now, not after an hour of training
     init_ray(spec.address, mock_gpus=math.ceil(spec.workers * spec.gpus_per_worker) if spec.mock_gpu else 0)
-    spec = spec.model_copy(update={"tags": {**driver_tags(), **spec.tags}})
+    # the driver's Ray tags: the workers cannot see the job submission id
+    spec = spec.model_copy(update={"tags": {**ray_tags(), **spec.tags}})
     start = time.perf_counter()
     result = fit(build_trainer(cfg, spec))
     wall = time.perf_counter() - start
@@ -189,7 +176,7 @@ def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
     except Exception as err:  # noqa: BLE001 - the store went away during training (degraded
         # tracking, see occprophet.tracking): the trained checkpoints still get their summary
         print(f"warning: MLflow run {spec.name!r} not looked up in {spec.tracking_uri}: "
-              f"{type(err).__name__}: {_first_line(err)}", file=sys.stderr, flush=True)
+              f"{type(err).__name__}: {first_line(err)}", file=sys.stderr, flush=True)
         run = None
     return {
         "name": spec.name,
