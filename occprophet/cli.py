@@ -183,7 +183,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     from .evaluate import baseline_lines, compare_with_baselines, format_comparison, save_summary
     from .profiling import profile
-    from .train.runner import SCORE_METRIC, load_model
+    from .metric_keys import SCORE_METRIC
+    from .train.runner import load_model
     from .train.service import format_summary, run_training
     from .viz import curve_figure, save_figure
 

@@ -17,6 +17,8 @@ from typing import Any
 
 import yaml
 
+from .tags import LABEL_TAG, PARAM_TAG_PREFIX, SEED_TAG, STOPPED_TAG, VARIANT_TAG
+
 #: (column, MLflow key of the child run, kind): final validation values of GMO
 METRICS = (("IoU_c", "val/iou_c/gmo"), ("IoU_f", "val/iou_f/gmo"), ("~IoU_f", "val/iou_f_pooled/gmo"))
 
@@ -57,7 +59,6 @@ def build_table(uri: str, parent_run_id: str) -> dict[str, Any]:
     """The table of the sweep whose MLflow parent run is ``parent_run_id``."""
     from mlflow import MlflowClient
 
-    from .run import LABEL_TAG, SEED_TAG, STOPPED_TAG, VARIANT_TAG
 
     client = MlflowClient(uri)
     parent = client.get_run(parent_run_id)
@@ -87,9 +88,9 @@ def build_table(uri: str, parent_run_id: str) -> dict[str, Any]:
             "params_m": _float(params.get("complexity.params_m")),
             "macs_g": _float(params.get("complexity.macs_g")),
             "run_ids": [r.info.run_id for r in runs],
-            "searched": {k.removeprefix("occprophet.sweep_param."): v
+            "searched": {k.removeprefix(PARAM_TAG_PREFIX): v
                          for k, v in (first.data.tags.items() if first is not None else [])
-                         if k.startswith("occprophet.sweep_param.")},
+                         if k.startswith(PARAM_TAG_PREFIX)},
             "paper": variants.get(variant, {}).get("paper", {}),
         }
         for column, key in METRICS:

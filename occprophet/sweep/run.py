@@ -25,18 +25,13 @@ from typing import Any
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..tracking import PARENT_TAG, RunTracker, check_tracking, find_runs, resolve_tracking_uri
-from ..train.failures import fit
 from ..train.preflight import check_data
-from ..train.service import (MOCK_GPU, RunSpec, build_trainer, format_resources, init_ray,
-                             worker_resources)
+from ..train.resources import MOCK_GPU, format_resources, worker_resources
+from ..train.service import RunSpec, build_trainer, init_ray
+from .report import build_table, publish_table
 from .spec import SweepPlan, SweepSpecError
+from .tags import LABEL_TAG, PARAM_TAG_PREFIX, ROLE_TAG, SEED_TAG, STOPPED_TAG, SWEEP_TAG, VARIANT_TAG
 
-ROLE_TAG = "occprophet.role"  # "sweep" on the parent run
-SWEEP_TAG = "occprophet.sweep"  # the sweep name, on parent and children
-VARIANT_TAG = "occprophet.sweep_variant"
-LABEL_TAG = "occprophet.sweep_label"
-SEED_TAG = "occprophet.sweep_seed"
-STOPPED_TAG = "occprophet.sweep_stopped_early"
 SPEC_ARTIFACT = "sweep.yaml"
 
 
@@ -106,13 +101,15 @@ def trial_identity(config: dict[str, Any], sweep_name: str) -> tuple[str, str, d
 
 def run_trial(config: dict[str, Any], runtime: _Runtime) -> None:
     """One Tune trial: compose the config, fit its ``TorchTrainer``, fail loudly on error."""
+    from ..train.failures import fit  # torch: only where a trial trains
+
     plan = runtime.plan
     params = {k: v for k, v in config.get("params", {}).items()}
     cfg = plan.trial_config(config.get("variant"), int(config["seed"]), params)
     name, variant, tags = trial_identity(config, runtime.sweep_name)
     if config.get("variant"):
         tags[LABEL_TAG] = plan.spec.variant(variant).display
-    tags.update({f"occprophet.sweep_param.{k}": str(v) for k, v in params.items()})
+    tags.update({f"{PARAM_TAG_PREFIX}{k}": str(v) for k, v in params.items()})
     tags[STOPPED_TAG] = "false"  # a resumed trial is no longer the stopped one
     spec = runtime.run.model_copy(update={
         "name": name, "parent_run_id": runtime.parent_run_id,
@@ -198,8 +195,6 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
     """Run (or with ``settings.resume`` continue) a sweep; returns a summary with the table."""
     import ray
     from ray import tune
-
-    from .report import build_table, publish_table
 
     plan.check()  # every variant's config composes before anything starts
     spec = plan.spec

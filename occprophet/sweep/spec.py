@@ -27,7 +27,7 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from ..config import Config, ConfigError, load_config, parse_override
-from ..train.runner import SCORE_METRIC
+from ..metric_keys import SCORE_METRIC
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 

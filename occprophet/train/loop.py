@@ -20,8 +20,9 @@ import torch
 from ..config import Config
 from ..profiling import peak_memory_mb
 from ..tracking import RunTracker
-from .runner import SCORE_METRIC, Stopwatch, TrainRunner
-from .service import format_resources
+from ..metric_keys import SCORE_METRIC
+from .resources import format_resources
+from .runner import Stopwatch, TrainRunner
 
 
 def train_loop_per_worker(config: dict[str, Any]) -> None:

@@ -26,14 +26,13 @@ from ..config import Config
 from ..data import build_dataset, collate
 from ..data.batch import to_device
 from ..data.sampler import ShardedEpochSampler
+from ..metric_keys import SCORE_METRIC  # noqa: F401 - its old home: callers import it here
 from ..metrics import OccupancyMetric
 from ..model import build_model
 from .optim import build_optimizer, build_scheduler, class_weight_at
 
 CHECKPOINT_FORMAT = 1
 STATE_FILE, WEIGHTS_FILE, META_FILE = "state.pt", "weights.pt", "meta.json"
-#: the validation metric that ranks checkpoints (paper's headline ~IoU_f on GMO)
-SCORE_METRIC = "val/iou_f_pooled/gmo"
 #: config groups a checkpoint's weights depend on; the rest (lr, steps, data size...) may change
 _ARCHITECTURE_GROUPS = ("grid", "cameras", "model")
 

@@ -20,15 +20,14 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..config import Config
+from ..metric_keys import SCORE_METRIC
 from ..tracking import check_tracking, first_line, latest_run_by_name, ray_tags, resolve_tracking_uri
+from .resources import MOCK_GPU, worker_resources
 
 #: quiet, deterministic Ray defaults for our processes (users can override in the environment)
 RAY_ENV_DEFAULTS = {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_USAGE_STATS_ENABLED": "0",
                     "RAY_TRAIN_ENABLE_PRINT_PATCH": "0"}  # progress lines once, not twice
 
-#: the custom resource GPU requests become under ``mock_gpu`` (Ray's own Train benchmark does the
-#: same): the scheduling path of a GPU cluster runs on CPU machines, the workers train on CPU
-MOCK_GPU = "MOCK_GPU"
 
 
 class RunSpec(BaseModel):
@@ -102,19 +101,6 @@ def start_local_ray(num_cpus: int, resources: dict[str, float] | None = None,
     return ray.get_runtime_context().gcs_address
 
 
-def worker_resources(spec: RunSpec) -> dict[str, float]:
-    """Ray resources of one training worker (GPUs as ``MOCK_GPU`` under ``spec.mock_gpu``)."""
-    resources = {"CPU": spec.cpus_per_worker}
-    if spec.gpus_per_worker:
-        resources[MOCK_GPU if spec.mock_gpu else "GPU"] = spec.gpus_per_worker
-    return resources
-
-
-def format_resources(resources: dict[str, float]) -> str:
-    """``{"CPU": 1.0, "MOCK_GPU": 1.0}`` -> ``"1 CPU, 1 MOCK_GPU"`` (tags and messages)."""
-    return ", ".join(f"{v:g} {k}" for k, v in resources.items())
-
-
 def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None):
     """The ``TorchTrainer`` for a run; sweeps build one per trial with Tune's report callback."""
     from ray.train import CheckpointConfig, FailureConfig, LoggingConfig, RunConfig, ScalingConfig
@@ -122,7 +108,6 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None):
 
     from .failures import StopOnPermanentError
     from .loop import train_loop_per_worker
-    from .runner import SCORE_METRIC
 
     name = spec.name or default_run_name(cfg)
     storage = str(Path(spec.storage).expanduser().resolve()) if "://" not in spec.storage else spec.storage
@@ -166,8 +151,6 @@ def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
     result = fit(build_trainer(cfg, spec))
     wall = time.perf_counter() - start
     metrics = dict(result.metrics or {})
-    from .runner import SCORE_METRIC
-
     scored = [(c, m) for c, m in (getattr(result, "best_checkpoints", None) or [])
               if isinstance(m.get(SCORE_METRIC), (int, float)) and m[SCORE_METRIC] == m[SCORE_METRIC]]
     best = max(scored, key=lambda cm: cm[1][SCORE_METRIC]) if scored else None
