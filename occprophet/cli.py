@@ -1,8 +1,5 @@
 """``occprophet <verb>``: every verb is a thin wiring of library functions.
 
-The ``--help`` texts are the user's manual of each verb: every flag says what it does and
-shows its default.
-
 Verbs: ``presets``, ``config``, ``profile`` (params / MACs / FLOPs, measured latency and
 memory), ``train`` (Ray Train + MLflow), ``evaluate`` (model or baseline, metric JSON),
 ``data synth|bench|show`` (the synthetic world), ``mlflow-ui`` (the dashboard on loopback),
@@ -17,59 +14,9 @@ import sys
 
 import yaml
 
+from .cli_help import EPILOG, MLFLOW_URI_HELP, PRODUCT, VerbParser, add_verb
 from .config import ConfigError, list_presets, load_config, preset_description
-
-PRODUCT = """OccProphet: camera-only 4D occupancy forecasting (the OccProphet paper, in plain PyTorch).
-Train it distributed on Ray Train, sweep it on Ray Tune, track every run in MLflow, and compare
-it with the static-world baselines, on CPUs or GPUs."""
-EPILOG = """first steps:
-  occprophet demo                     profile, train cpu-demo (~15 min on 2 CPU cores), compare
-  occprophet presets                  the named configurations
-  occprophet config --preset cpu-demo what `train` runs by default, as YAML
-  occprophet train --help             every flag of a verb, with its default
-  occprophet mlflow-ui                the dashboard of the runs (sqlite:///./mlflow.db)
-
-The default preset: config cpu-smoke, profile paper-nuscenes, train / evaluate / data / demo
-cpu-demo (each verb's --help shows it)."""
-
-
-class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
-    """Keeps the epilog's lines; appends ``(default: X)`` to every flag that has a default."""
-
-    def _get_help_string(self, action: argparse.Action) -> str:
-        text = action.help or ""
-        default = action.default
-        if "%(default)" in text or "(default" in text or not action.option_strings or \
-                default is None or default is False or default == [] or default == argparse.SUPPRESS:
-            return text
-        return f"{text} (default: %(default)s)"
-
-
-class _Parser(argparse.ArgumentParser):
-    """Every verb's parser: its defaults shown; an unknown flag is reported with its usage."""
-
-    def __init__(self, *args, **kwargs) -> None:
-        kwargs.setdefault("formatter_class", _HelpFormatter)
-        super().__init__(*args, **kwargs)
-
-
-def _verb(sub, name: str, text: str, **kwargs) -> argparse.ArgumentParser:
-    """A verb: ``text`` in the verb list and atop its own --help; errors show its own usage."""
-    p = sub.add_parser(name, help=text, description=text, **kwargs)
-    p.set_defaults(verb_parser=p)
-    return p
-
-
-#: the paper's complexity figures, printed next to ours (params M, MACs G)
-PAPER_COMPLEXITY = {
-    "paper-nuscenes": (82.0, 1985.0),
-    "paper-r18 (linear forecaster = paper E4A row)": (67.0, 1737.0),
-    "ocfnet-nuscenes": (370.0, 6434.0),
-}
-
-
-MLFLOW_URI_HELP = "tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///<cwd>/mlflow.db)"
-
+from .demo import DEMO_NOMINAL_MINUTES, demo_schedule  # noqa: F401 - demo_schedule: tests import it here
 
 def _add_config_args(p: argparse.ArgumentParser, default: str = "cpu-smoke") -> None:
     p.add_argument("--preset", default=default, help=f"named config ({', '.join(list_presets())})")
@@ -131,140 +78,17 @@ def format_profile(report: dict) -> str:
     return "\n".join(lines)
 
 
-#: the wall-clock budget the demo presets' schedules are sized for (cpu-demo: 2 epochs on 2 cores)
-DEMO_NOMINAL_MINUTES = 15
-
-
-def demo_schedule(cfg, minutes: float, workers: int) -> dict[str, int]:
-    """``train.max_steps`` / ``train.val_every`` for a ``minutes`` training budget.
-
-    The resolved schedule (``schedule_steps`` at ``train_sequences // workers`` samples per rank)
-    is taken to fill ``DEMO_NOMINAL_MINUTES``: ``max_steps = round(total * minutes / nominal)``,
-    and ``val_every`` is chosen so the run validates as often as the nominal one does
-    (``ceil(total / val_every)`` times, the last at the final step).  Deterministic: nothing is
-    timed.
-    """
-    import math
-
-    from .train.runner import schedule_steps
-
-    if not minutes > 0:
-        raise ValueError(f"--minutes must be > 0, got {minutes}")
-    _, total, val_every = schedule_steps(cfg.train, cfg.data.train_sequences // max(workers, 1))
-    max_steps = max(1, round(total * minutes / DEMO_NOMINAL_MINUTES))
-    validations = max(1, math.ceil(total / val_every))
-    return {"max_steps": max_steps, "val_every": max(1, math.ceil(max_steps / validations)),
-            "validations": validations, "nominal_steps": total, "nominal_val_every": val_every}
-
-
-def _demo_checkpoint(summary: dict) -> tuple[str, str]:
-    """(directory, where it came from) of the run's best weights: the MLflow ``best_checkpoint``
-    artifact, else Ray's best checkpoint (tracking degraded)."""
-    if summary.get("mlflow_run_id"):
-        try:
-            path = _download_best_checkpoint(argparse.Namespace(
-                run_id=summary["mlflow_run_id"], mlflow_uri=summary["tracking_uri"]))
-            return path, f"MLflow run {summary['mlflow_run_id']} artifact best_checkpoint"
-        except Exception as err:  # noqa: BLE001 - fall back to Ray's copy, say so
-            _log(f"warning: best_checkpoint artifact not downloaded ({type(err).__name__}: {err})")
-    if summary.get("best_checkpoint"):
-        return summary["best_checkpoint"], "Ray best checkpoint (no MLflow artifact)"
-    raise ValueError("the run has no best checkpoint to evaluate (no validation scored)")
-
-
 def cmd_demo(args: argparse.Namespace) -> int:
     """Profile the paper configurations, train cpu-demo on Ray, compare with the baselines."""
     import os
-    import time
-    from pathlib import Path
 
-    import torch
-    from mlflow import MlflowClient
-
-    from .evaluate import baseline_lines, compare_with_baselines, format_comparison, save_summary
-    from .profiling import profile
-    from .metric_keys import SCORE_METRIC
-    from .train.runner import load_model
-    from .train.service import format_summary, run_training
-    from .viz import curve_figure, save_figure
+    from .demo import run_demo
 
     if args.minutes is not None and (args.max_steps is not None or args.epochs is not None):
         raise ValueError("--minutes sets the schedule itself; drop --max-steps / --epochs")
-    _log("== complexity of the paper configurations (meta device, no memory used)")
-    rows = [("paper-nuscenes", []), ("paper-r18 (linear forecaster = paper E4A row)",
-                                      ["model.forecaster=linear"]), ("ocfnet-nuscenes", [])]
-    print(f"{'config':48s} {'params M':>9s} {'paper':>6s} {'MACs G':>8s} {'paper':>6s}")
-    for label, sets in rows:
-        r = profile(load_config(label.split()[0], sets))
-        p_params, p_macs = PAPER_COMPLEXITY[label]
-        print(f"{label:48s} {r['params_m']:9.1f} {p_params:6.0f} {r['macs_g']:8.0f} {p_macs:6.0f}")
-
     if args.workers is None:
         args.workers = max(1, min(2, os.cpu_count() or 1))
-    overrides = _train_overrides(args)
-    cfg = load_config(args.preset, overrides)
-    if args.minutes is not None:
-        plan = demo_schedule(cfg, args.minutes, args.workers)
-        cfg = load_config(args.preset, overrides + [f"train.max_steps={plan['max_steps']}",
-                                                    f"train.val_every={plan['val_every']}"])
-        print(f"--minutes {args.minutes:g}: train.max_steps={plan['max_steps']} "
-              f"train.val_every={plan['val_every']} ({plan['validations']} validation(s); the "
-              f"schedule's {plan['nominal_steps']} steps, validating every "
-              f"{plan['nominal_val_every']}, are sized for {DEMO_NOMINAL_MINUTES} min)")
-    _log(f"== training {cfg.preset} on the {cfg.data.dataset} world with {args.workers} Ray worker(s)")
-    summary = run_training(cfg, _run_spec(args))
-    print(format_summary(summary))
-    if summary.get("error"):
-        return 1
-
-    checkpoint, origin = _demo_checkpoint(summary)
-    device = "cuda" if torch.cuda.is_available() else "cpu"
-    model, _, meta = load_model(checkpoint, device)
-    n = cfg.data.val_sequences
-    _log(f"== the best checkpoint (step {meta.get('step')}, {origin}) and the baselines on the "
-         f"same {n} val sequences, one pass")
-    started = time.perf_counter()
-    result = compare_with_baselines(cfg, model, limit=n, progress=_log, device=device,
-                                    prefix=cfg.train.val_limit)
-    result.update({"steps": summary.get("steps"), "checkpoint_step": meta.get("step"),
-                   "checkpoint": origin, "mlflow_run_id": summary.get("mlflow_run_id"),
-                   "minutes": args.minutes, "train_wall_s": summary.get("wall_s"),
-                   "eval_wall_s": round(time.perf_counter() - started, 1)})
-    out = Path.cwd() / "outputs" / "demo"
-    path = save_summary(result, out / "summary.json")
-    print()
-    print(format_comparison(result))
-
-    # the curve: in-training validation (first val_limit sequences) against the baselines on the
-    # same sequences when the pass took that prefix, else on all N
-    curve_block = result.get("at_prefix") or result
-    where = (f"the first {curve_block['val_sequences']} val sequences (in-training validation)"
-             if "at_prefix" in result else f"{curve_block['val_sequences']} val sequences")
-    history, client = [], None
-    if summary.get("mlflow_run_id"):
-        client = MlflowClient(summary["tracking_uri"])
-        history = sorted((m.step, m.value) for m in
-                         client.get_metric_history(summary["mlflow_run_id"], SCORE_METRIC))
-    curve = curve_figure({"OccProphet ~IoU_f (GMO)": history}, baseline_lines(curve_block),
-                         title=f"{cfg.preset}: ~IoU_f GMO on {where}", ylabel="~IoU_f GMO (%)")
-    save_figure(curve, out / "curve.png")
-    if client is not None:
-        client.log_figure(summary["mlflow_run_id"], curve, "demo/curve.png")
-    print(f"\nvalidation ~IoU_f GMO on {where}; baselines there: " +
-          "  ".join(f"{k} {v:.2f}" for k, v in baseline_lines(curve_block).items()))
-    if "at_prefix" in result:  # the same weights on the same sequences: should match the curve
-        best = summary.get("metrics", {}).get("best/score")
-        rescored = result["at_prefix"]["model"]["iou_f_pooled"]
-        print("best checkpoint re-scored there: ~IoU_f "
-              + ("-" if rescored is None else f"{rescored:.2f}")
-              + f" (in training: {'-' if best is None else f'{best:.2f}'})")
-    print(f"{'step':>6s} {'~IoU_f':>8s}")
-    for step, value in history:
-        print(f"{step:6d} {value:8.2f}")
-    dashboard = (f"   dashboard: occprophet mlflow-ui --mlflow-uri {summary['tracking_uri']}"
-                 if client is not None else "")
-    print(f"\nsummary: {path}\ncurve: {out / 'curve.png'}{dashboard}")
-    return 0
+    return run_demo(args.preset, _train_overrides(args), args.minutes, _run_spec(args), log=_log)
 
 
 def _add_run_args(p: argparse.ArgumentParser) -> None:
@@ -328,6 +152,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from .sweep import SweepPlan, SweepSettings, load_spec, run_sweep
+    from .sweep.report import complexity_table, plan_rows
 
     plan = SweepPlan(spec=load_spec(args.spec), source=args.spec,
                      preset=args.preset, overrides=_train_overrides(args), only=args.only,
@@ -340,10 +165,10 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         max_failures=args.max_failures, verbose=args.verbose)
     plan.check()
     if args.print_plan:
-        print(json.dumps(_sweep_plan_rows(plan), indent=2))
+        print(json.dumps(plan_rows(plan), indent=2))
         return 0
     if args.profile:
-        print(_sweep_complexity(plan))
+        print(complexity_table(plan))
         return 0
     summary = run_sweep(plan, settings)
     from .sweep import to_markdown
@@ -356,33 +181,6 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({k: v for k, v in summary.items() if k != "table"}, indent=2, default=str))
     return {"FINISHED": 0, "KILLED": 130}.get(summary["status"], 1)
-
-
-def _sweep_complexity(plan) -> str:
-    """Params / MACs of every row at the sweep's preset (meta device), next to the paper's."""
-    from .profiling import profile
-
-    lines = [f"{plan.spec.name} at {plan.preset or plan.spec.preset} (counted on the meta device)",
-             f"{'variant':24s} {'params M':>9s} {'paper':>6s} {'MACs G':>9s} {'paper':>6s}"]
-    for variant in plan.trial_variants:
-        report = profile(plan.trial_config(variant.name, plan.trial_seeds[0]))
-        paper = {k: f"{variant.paper[k]:.0f}" if k in variant.paper else "-"
-                 for k in ("params_m", "macs_g")}
-        lines.append(f"{variant.display:24s} {report['params_m']:9.3f} {paper['params_m']:>6s} "
-                     f"{report['macs_g']:9.1f} {paper['macs_g']:>6s}")
-    return "\n".join(lines)
-
-
-def _sweep_plan_rows(plan) -> list[dict]:
-    """Every grid trial's variant, seed and the config values it changes (--print-plan)."""
-    base = plan.trial_config(seed=plan.trial_seeds[0]).to_flat_dict()
-    rows = []
-    for variant in plan.trial_variants or [None]:
-        for seed in plan.trial_seeds:
-            flat = plan.trial_config(variant.name if variant else None, seed).to_flat_dict()
-            rows.append({"variant": variant.name if variant else "(searched)", "seed": seed,
-                         "changes": {k: v for k, v in flat.items() if base.get(k) != v}})
-    return rows
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -415,21 +213,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
         path = args.checkpoint or _download_best_checkpoint(args)
         model, cfg, _meta = load_model(path, device)
-        if args.overrides or args.preset_given:
-            cfg = cfg.model_validate({**cfg.model_dump(mode="json"),
-                                      **_data_only(load_config(args.preset, args.overrides))})
+        if args.overrides or args.preset_given:  # score the checkpoint on that data (split, world)
+            data = load_config(args.preset, args.overrides).data.model_dump(mode="json")
+            cfg = cfg.model_validate({**cfg.model_dump(mode="json"), "data": data})
     else:
         cfg = load_config(args.preset, args.overrides)
     result = evaluate(cfg, args.split, baseline=args.baseline, model=model, limit=args.limit,
                       device=device, progress=_log)
     if args.log_mlflow and args.run_id:
-        from mlflow import MlflowClient
-
         from .tracking import resolve_tracking_uri
-        client = MlflowClient(resolve_tracking_uri(args.mlflow_uri))
-        for key, value in result["metrics"].items():
-            if isinstance(value, float) and value == value:  # NaN (empty class) is not logged
-                client.log_metric(args.run_id, f"eval/{args.split}/{key}", value)
+        from .tracking.runs import log_evaluation
+        log_evaluation(resolve_tracking_uri(args.mlflow_uri), args.run_id, args.split, result["metrics"])
     if args.json:
         print(json.dumps(result, indent=2))
     else:
@@ -437,19 +231,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _data_only(cfg) -> dict:
-    """The data group of a config: which split/world to score a checkpoint on."""
-    return {"data": cfg.data.model_dump(mode="json")}
-
-
 def _download_best_checkpoint(args: argparse.Namespace) -> str:
-    import mlflow
-
     from .tracking import resolve_tracking_uri
+    from .tracking.runs import download_artifact_dir
 
-    uri = resolve_tracking_uri(args.mlflow_uri)
-    return mlflow.artifacts.download_artifacts(run_id=args.run_id, artifact_path="best_checkpoint",
-                                               tracking_uri=uri)
+    return download_artifact_dir(args.run_id, "best_checkpoint", resolve_tracking_uri(args.mlflow_uri))
 
 
 def cmd_mlflow_ui(args: argparse.Namespace) -> int:
@@ -503,17 +289,19 @@ def cmd_data(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="occprophet", description=PRODUCT, epilog=EPILOG)
+    parser = VerbParser(prog="occprophet", description=PRODUCT, epilog=EPILOG)
     sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
 
-    p = _verb(sub, "presets", "list the named configurations")
+    p = add_verb(sub, "presets", "list the named configurations")
     p.set_defaults(fn=cmd_presets)
 
-    p = _verb(sub, "config", "print a resolved configuration as YAML (default preset cpu-smoke; --preset cpu-demo shows what train runs)")
+    p = add_verb(sub, "config", "print a resolved configuration as YAML (default preset cpu-smoke; "
+                 "--preset cpu-demo shows what train runs)")
     _add_config_args(p)
     p.set_defaults(fn=cmd_config)
 
-    p = _verb(sub, "profile", "params, MACs/FLOPs per component; --measure for latency (default preset paper-nuscenes)")
+    p = add_verb(sub, "profile", "params, MACs/FLOPs per component; --measure for latency (default "
+                 "preset paper-nuscenes)")
     _add_config_args(p, default="paper-nuscenes")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--compact", action="store_true", help="with --json: one line")
@@ -526,13 +314,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--forward-only", action="store_true", help="skip the train-step measurement")
     p.set_defaults(fn=cmd_profile)
 
-    p = _verb(sub, "train", "train on Ray Train (DDP), tracked in MLflow (default preset cpu-demo)")
+    p = add_verb(sub, "train", "train on Ray Train (DDP), tracked in MLflow (default preset "
+                 "cpu-demo)")
     _add_config_args(p, default="cpu-demo")
     _add_run_args(p)
     p.add_argument("--json", action="store_true", help="also print the summary as JSON")
     p.set_defaults(fn=cmd_train)
 
-    p = _verb(sub, "sweep", "a Ray Tune sweep of a tune_spaces/*.yaml table, in MLflow (the spec names its preset)")
+    p = add_verb(sub, "sweep", "a Ray Tune sweep of a tune_spaces/*.yaml table, in MLflow (the "
+                 "spec names its preset)")
     p.add_argument("spec", help="sweep spec, e.g. tune_spaces/components.yaml")
     p.add_argument("--preset", default=None, help="replace the spec's preset (e.g. cpu-demo; the "
                    "preset then keeps its own schedule)")
@@ -553,14 +343,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="also print the summary as JSON")
     p.set_defaults(fn=cmd_sweep)
 
-    p = _verb(sub, "report", "rebuild a sweep's table (markdown, CSV, plot) from MLflow")
+    p = add_verb(sub, "report", "rebuild a sweep's table (markdown, CSV, plot) from MLflow")
     p.add_argument("--sweep-run", required=True, help="the sweep's MLflow parent run id")
     p.add_argument("--mlflow-uri", default=None, help=MLFLOW_URI_HELP)
     p.add_argument("--out", default=None, help="directory (default ./sweep-report-<sweep>)")
     p.add_argument("--log-mlflow", action="store_true", help="also log the table to the parent run")
     p.set_defaults(fn=cmd_report)
 
-    p = _verb(sub, "evaluate", "metrics of a checkpoint, an MLflow run or a baseline (default preset cpu-demo)")
+    p = add_verb(sub, "evaluate", "metrics of a checkpoint, an MLflow run or a baseline (default "
+                 "preset cpu-demo)")
     _add_config_args(p, default="cpu-demo")
     source = p.add_mutually_exclusive_group()
     source.add_argument("--checkpoint", help="checkpoint directory (full or weights-only)")
@@ -577,12 +368,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(fn=cmd_evaluate)
 
-    p = _verb(sub, "data", "the synthetic world: synth (write Cam4DOcc layout), bench, show")
+    p = add_verb(sub, "data", "the synthetic world: synth (write Cam4DOcc layout), bench, show")
     data_sub = p.add_subparsers(dest="data_verb", required=True)
     for verb, text in (("synth", "write N sequences in the Cam4DOcc on-disk layout"),
                        ("bench", "sequences per second per worker"),
                        ("show", "pictures of sequences (cameras, labels over 7 frames, flow)")):
-        q = _verb(data_sub, verb, text)
+        q = add_verb(data_sub, verb, text)
         _add_config_args(q, default="cpu-demo")
         q.add_argument("--split", default="train", choices=["train", "val"], help="which split")
         if verb in ("synth", "show"):
@@ -594,14 +385,15 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--json", action="store_true", help="print the result as JSON")
         q.set_defaults(fn=cmd_data)
 
-    p = _verb(sub, "mlflow-ui", "serve the MLflow dashboard on loopback, in its model-training view")
+    p = add_verb(sub, "mlflow-ui", "serve the MLflow dashboard on loopback, in its model-training "
+                 "view")
     p.add_argument("--mlflow-uri", default=None, help=MLFLOW_URI_HELP)
     p.add_argument("--host", default="127.0.0.1", help="bind address (0.0.0.0: every interface)")
     p.add_argument("--port", type=int, default=5000, help="port of the dashboard")
     p.add_argument("--print-only", action="store_true", help="print the command, do not run it")
     p.set_defaults(fn=cmd_mlflow_ui)
 
-    p = _verb(sub, "mlflow-server", "team MLflow server: database backend store, "
+    p = add_verb(sub, "mlflow-server", "team MLflow server: database backend store, "
               "artifacts served through it")
     p.add_argument("--backend-store-uri", default=None,
                    help="SQLAlchemy URI, e.g. postgresql://USER:PASSWORD@HOST:5432/DB "
@@ -615,7 +407,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="print the command (password hidden); check and start nothing")
     p.set_defaults(fn=cmd_mlflow_server)
 
-    p = _verb(sub, "demo", "quickstart main job: profile, train cpu-demo, compare baselines")
+    p = add_verb(sub, "demo", "quickstart main job: profile, train cpu-demo, compare baselines")
     _add_config_args(p, default="cpu-demo")
     _add_run_args(p)
     p.add_argument("--minutes", type=float, default=None,

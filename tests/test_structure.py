@@ -7,7 +7,7 @@ from pathlib import Path
 PACKAGE = Path(__file__).resolve().parents[1] / "occprophet"
 
 #: modules over the size limit, owned by other work (split there, then drop them from here)
-LONG_MODULES = {"data/cam4docc.py", "data/synthetic/scene.py", "data/synthetic/render.py", "cli.py"}
+LONG_MODULES = {"data/cam4docc.py", "data/synthetic/scene.py", "data/synthetic/render.py"}
 LONG_CLASSES = {"data/cam4docc.py:Cam4DOccDataset"}
 MAX_MODULE_LINES, MAX_CLASS_LINES = 450, 200
 

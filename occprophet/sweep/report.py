@@ -242,3 +242,32 @@ def publish_table(table: dict[str, Any], directory: str | Path, client=None,
         for path in paths.values():
             client.log_artifact(run_id, str(path), "table")
     return {k: str(v) for k, v in paths.items()}
+
+
+# ------------------------------------------------------------- a plan, before it runs
+
+def complexity_table(plan) -> str:
+    """Params / MACs of every row at the sweep's preset (meta device), next to the paper's."""
+    from ..profiling import profile
+
+    lines = [f"{plan.spec.name} at {plan.preset or plan.spec.preset} (counted on the meta device)",
+             f"{'variant':24s} {'params M':>9s} {'paper':>6s} {'MACs G':>9s} {'paper':>6s}"]
+    for variant in plan.trial_variants:
+        report = profile(plan.trial_config(variant.name, plan.trial_seeds[0]))
+        paper = {k: f"{variant.paper[k]:.0f}" if k in variant.paper else "-"
+                 for k in ("params_m", "macs_g")}
+        lines.append(f"{variant.display:24s} {report['params_m']:9.3f} {paper['params_m']:>6s} "
+                     f"{report['macs_g']:9.1f} {paper['macs_g']:>6s}")
+    return "\n".join(lines)
+
+
+def plan_rows(plan) -> list[dict]:
+    """Every grid trial's variant, seed and the config values it changes (--print-plan)."""
+    base = plan.trial_config(seed=plan.trial_seeds[0]).to_flat_dict()
+    rows = []
+    for variant in plan.trial_variants or [None]:
+        for seed in plan.trial_seeds:
+            flat = plan.trial_config(variant.name if variant else None, seed).to_flat_dict()
+            rows.append({"variant": variant.name if variant else "(searched)", "seed": seed,
+                         "changes": {k: v for k, v in flat.items() if base.get(k) != v}})
+    return rows

@@ -144,3 +144,21 @@ def register_checkpoint(client: Any, run_id: str, name: str, artifact_path: str 
         log.warning("MLflow: model %r not registered for run %s (%s: %s); the checkpoint stays "
                     "a run artifact", name, run_id, type(err).__name__, first_line(err))
         return None
+
+
+def download_artifact_dir(run_id: str, artifact_path: str, uri: str) -> str:
+    """Download a run's artifact directory (e.g. ``best_checkpoint``); returns the local path."""
+    import mlflow
+
+    return mlflow.artifacts.download_artifacts(run_id=run_id, artifact_path=artifact_path,
+                                               tracking_uri=uri)
+
+
+def log_evaluation(uri: str, run_id: str, split: str, metrics: dict) -> None:
+    """``eval/<split>/<key>`` metrics on an existing run (``occprophet evaluate --log-mlflow``)."""
+    from mlflow import MlflowClient
+
+    client = MlflowClient(uri)
+    for key, value in metrics.items():
+        if isinstance(value, float) and value == value:  # NaN (empty class) is not logged
+            client.log_metric(run_id, f"eval/{split}/{key}", value)

@@ -1,0 +1,48 @@
+"""What ``occprophet --help`` says: the product, first steps, and every flag with its default."""
+
+from __future__ import annotations
+
+import argparse
+
+PRODUCT = """OccProphet: camera-only 4D occupancy forecasting (the OccProphet paper, in plain PyTorch).
+Train it distributed on Ray Train, sweep it on Ray Tune, track every run in MLflow, and compare
+it with the static-world baselines, on CPUs or GPUs."""
+EPILOG = """first steps:
+  occprophet demo                     profile, train cpu-demo (~15 min on 2 CPU cores), compare
+  occprophet presets                  the named configurations
+  occprophet config --preset cpu-demo what `train` runs by default, as YAML
+  occprophet train --help             every flag of a verb, with its default
+  occprophet mlflow-ui                the dashboard of the runs (sqlite:///./mlflow.db)
+
+The default preset: config cpu-smoke, profile paper-nuscenes, train / evaluate / data / demo
+cpu-demo (each verb's --help shows it)."""
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """Keeps the epilog's lines; appends ``(default: X)`` to every flag that has a default."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if "%(default)" in text or "(default" in text or not action.option_strings or \
+                default is None or default is False or default == [] or default == argparse.SUPPRESS:
+            return text
+        return f"{text} (default: %(default)s)"
+
+
+class VerbParser(argparse.ArgumentParser):
+    """Every verb's parser: its defaults shown; an unknown flag is reported with its usage."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("formatter_class", HelpFormatter)
+        super().__init__(*args, **kwargs)
+
+
+def add_verb(sub, name: str, text: str, **kwargs) -> argparse.ArgumentParser:
+    """A verb: ``text`` in the verb list and atop its own --help; errors show its own usage."""
+    p = sub.add_parser(name, help=text, description=text, **kwargs)
+    p.set_defaults(verb_parser=p)
+    return p
+
+
+MLFLOW_URI_HELP = "tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///<cwd>/mlflow.db)"
