@@ -120,14 +120,18 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
                         help="epochs to train instead of --max-steps (default: the preset's)")
 
 
-def _run_spec(args: argparse.Namespace):
-    from .train.service import RunSpec
+def _run_spec(args: argparse.Namespace, resources: bool = True):
+    """The RunSpec of the run flags (``resources=False``: a sweep's template of every trial)."""
+    from .train.run_spec import RunSpec
 
-    return RunSpec(name=args.name, workers=args.workers or 1, cpus_per_worker=args.cpus_per_worker,
-                   gpus_per_worker=args.gpus_per_worker, mock_gpu=args.mock_gpu,
-                   placement_strategy=args.placement_strategy, storage=args.storage,
+    spec = RunSpec(mock_gpu=args.mock_gpu, placement_strategy=args.placement_strategy,
                    tracking_uri=args.mlflow_uri, experiment=args.experiment, address=args.address,
                    max_failures=args.max_failures, verbose=args.verbose)
+    if not resources:
+        return spec
+    return spec.model_copy(update={"name": args.name, "workers": args.workers or 1,
+                                   "cpus_per_worker": args.cpus_per_worker,
+                                   "gpus_per_worker": args.gpus_per_worker, "storage": args.storage})
 
 
 def _train_overrides(args: argparse.Namespace) -> list[str]:
@@ -158,11 +162,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
                      preset=args.preset, overrides=_train_overrides(args), only=args.only,
                      seeds=args.seeds, samples=args.samples)
     settings = SweepSettings(
-        name=args.name, storage=args.storage, tracking_uri=args.mlflow_uri,
-        experiment=args.experiment, address=args.address, max_concurrent=args.max_concurrent,
+        name=args.name, storage=args.storage, max_concurrent=args.max_concurrent,
         resume=args.resume, workers=args.workers, cpus_per_worker=args.cpus_per_worker,
-        gpus_per_worker=args.gpus_per_worker, mock_gpu=args.mock_gpu,
-        max_failures=args.max_failures, verbose=args.verbose)
+        gpus_per_worker=args.gpus_per_worker, run=_run_spec(args, resources=False))
     plan.check()
     if args.print_plan:
         print(json.dumps(plan_rows(plan), indent=2))
@@ -221,8 +223,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     result = evaluate(cfg, args.split, baseline=args.baseline, model=model, limit=args.limit,
                       device=device, progress=_log)
     if args.log_mlflow and args.run_id:
-        from .tracking import resolve_tracking_uri
-        from .tracking.runs import log_evaluation
+        from .tracking import log_evaluation, resolve_tracking_uri
         log_evaluation(resolve_tracking_uri(args.mlflow_uri), args.run_id, args.split, result["metrics"])
     if args.json:
         print(json.dumps(result, indent=2))
@@ -232,8 +233,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _download_best_checkpoint(args: argparse.Namespace) -> str:
-    from .tracking import resolve_tracking_uri
-    from .tracking.runs import download_artifact_dir
+    from .tracking import download_artifact_dir, resolve_tracking_uri
 
     return download_artifact_dir(args.run_id, "best_checkpoint", resolve_tracking_uri(args.mlflow_uri))
 

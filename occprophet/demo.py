@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from .config import load_config
-from .tracking.runs import download_artifact_dir
+from .tracking import download_artifact_dir
 from .train.service import RunSpec
 
 #: the paper's complexity figures, printed next to ours (params M, MACs G)

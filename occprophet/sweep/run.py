@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..tracking import PARENT_TAG, RunTracker, check_tracking, find_runs, resolve_tracking_uri
 from ..train.preflight import check_data
@@ -36,24 +36,34 @@ SPEC_ARTIFACT = "sweep.yaml"
 
 
 class SweepSettings(BaseModel):
-    """Where and how a sweep runs (the plan says what its trials train)."""
+    """Where and how a sweep runs (the plan says what its trials train).
+
+    ``run`` is the template of every trial's Train run (tracking, Ray address, mock GPUs,
+    restarts, console); the sweep fills in each trial's name, storage and resources.  Its fields
+    may also be given flat, ``SweepSettings(tracking_uri=..., max_failures=0)``.
+    """
 
     model_config = ConfigDict(extra="forbid")
 
     name: str | None = None  # default: <spec>-<preset>-<digest of the plan>
     storage: str = "outputs/sweeps"
-    tracking_uri: str | None = None
-    experiment: str = "occprophet"
-    address: str | None = None
     max_concurrent: int | None = Field(None, ge=1)
     resume: bool = False
     workers: int | None = Field(None, ge=1)  # override the spec's resources
     cpus_per_worker: float | None = Field(None, gt=0)
     gpus_per_worker: float | None = Field(None, ge=0)
-    mock_gpu: bool = False
-    max_failures: int = Field(3, ge=0)  # per trial: worker restarts from its checkpoint
-    system_metrics: bool = True
-    verbose: bool = False  # Ray Train's INFO logs on the console too (see RunSpec.verbose)
+    run: RunSpec = Field(default_factory=RunSpec)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _flat_run_fields(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            flat = {k: data[k] for k in data if k in RunSpec.model_fields and k not in cls.model_fields}
+            if flat:
+                run = data.get("run") or {}
+                run = run.model_dump() if isinstance(run, RunSpec) else dict(run)
+                data = {k: v for k, v in data.items() if k not in flat} | {"run": {**run, **flat}}
+        return data
 
 
 class _Runtime(BaseModel):
@@ -199,7 +209,7 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
     plan.check()  # every variant's config composes before anything starts
     spec = plan.spec
     name = settings.name or plan.default_name()
-    uri = resolve_tracking_uri(settings.tracking_uri)
+    uri = resolve_tracking_uri(settings.run.tracking_uri)
     for cfg in _variant_configs(plan):  # on the driver, before Ray starts
         check_data(cfg)
     check_tracking(uri)
@@ -216,19 +226,18 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
                              "(check --name, --storage and the spec/overrides, which fix the name)")
 
     res = spec.resources
-    run = RunSpec(
-        workers=settings.workers or res.workers,
-        cpus_per_worker=settings.cpus_per_worker or res.cpus_per_worker,
-        gpus_per_worker=res.gpus_per_worker if settings.gpus_per_worker is None
+    run = settings.run.model_copy(update={
+        "workers": settings.workers or res.workers,
+        "cpus_per_worker": settings.cpus_per_worker or res.cpus_per_worker,
+        "gpus_per_worker": res.gpus_per_worker if settings.gpus_per_worker is None
         else settings.gpus_per_worker,
-        mock_gpu=settings.mock_gpu, storage=f"{experiment_dir}/train_runs", tracking_uri=uri,
-        experiment=settings.experiment, max_failures=settings.max_failures,
-        system_metrics=settings.system_metrics, verbose=settings.verbose)
+        "storage": f"{experiment_dir}/train_runs", "tracking_uri": uri})
+    experiment = run.experiment
     need = trial_resources(run, res.driver_cpus)
     combos = len(plan.trial_variants) * len(plan.trial_seeds) if spec.is_grid else plan.num_samples
-    mock = math.ceil(need.get(MOCK_GPU, 0) * combos) if settings.mock_gpu else 0
-    init_ray(settings.address, mock_gpus=mock)
-    local = not (settings.address or os.environ.get("RAY_ADDRESS"))
+    mock = math.ceil(need.get(MOCK_GPU, 0) * combos) if run.mock_gpu else 0
+    init_ray(run.address, mock_gpus=mock)
+    local = not (run.address or os.environ.get("RAY_ADDRESS"))
     fits = fitting_trials(need, ray.cluster_resources())
     if fits < 1:
         have = ray.cluster_resources()
@@ -241,7 +250,7 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
         _say(f"warning: {text}; waiting for the cluster to scale up{hint}")
     max_concurrent = settings.max_concurrent or spec.max_concurrent or max(fits, 1)
 
-    tracker = RunTracker(uri, settings.experiment, system_metrics=False)
+    tracker = RunTracker(uri, experiment, system_metrics=False)
     tracker.start(name, None, tags={ROLE_TAG: "sweep", SWEEP_TAG: name,
                                    "occprophet.sweep_spec": plan.source,
                                    "occprophet.storage": experiment_dir})
@@ -276,7 +285,7 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
         status = "KILLED"
         raise
     finally:
-        _close_stopped_children(uri, settings.experiment, tracker.run_id)
+        _close_stopped_children(uri, experiment, tracker.run_id)
         wall = time.perf_counter() - start
         table = build_table(uri, tracker.run_id)
         written = publish_table(table, experiment_dir, tracker.client, tracker.run_id)

@@ -16,7 +16,8 @@ starts any worker.  One module per job:
 
 from .errors import ConfigMismatchError, TrackingError, first_line
 from .run_tracker import TERMINAL_STATUSES, RunTracker
-from .runs import DEFAULT_EXPERIMENT, find_runs, latest_run_by_name
+from .runs import (DEFAULT_EXPERIMENT, download_artifact_dir, find_runs, latest_run_by_name,
+                   log_evaluation)
 from .tags import PARENT_TAG, RUN_NAME_TAG, STARTS_TAG, default_tags, ray_tags, variant_of
 from .ui import (check_port_free, existing_experiment_id, mlflow_ui_command, mlflow_ui_url,
                  serve_ui)
@@ -27,5 +28,5 @@ __all__ = [
     "check_tracking", "find_runs", "latest_run_by_name", "mlflow_ui_command", "variant_of",
     "default_tags", "sqlite_path", "mlflow_ui_url", "existing_experiment_id", "check_port_free",
     "serve_ui", "first_line", "ray_tags", "DEFAULT_EXPERIMENT", "DB_NAME", "PARENT_TAG",
-    "RUN_NAME_TAG", "STARTS_TAG", "TERMINAL_STATUSES",
+    "RUN_NAME_TAG", "STARTS_TAG", "TERMINAL_STATUSES", "download_artifact_dir", "log_evaluation",
 ]

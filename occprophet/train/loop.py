@@ -22,13 +22,15 @@ from ..profiling import peak_memory_mb
 from ..tracking import RunTracker
 from ..metric_keys import SCORE_METRIC
 from .resources import format_resources
+from .run_spec import RUN_ID_KEY, RunSpec
 from .runner import Stopwatch, TrainRunner
 
 
 def train_loop_per_worker(config: dict[str, Any]) -> None:
-    if not config["run"].get("verbose"):
+    loop = WorkerLoop(config)
+    if not loop.spec.verbose:
         quiet_ray_train_reports()
-    WorkerLoop(config).run()
+    loop.run()
 
 
 class _DropReportLines(logging.Filter):
@@ -47,13 +49,15 @@ def quiet_ray_train_reports() -> None:
     for handler in logging.getLogger().handlers:
         if isinstance(handler, logging.StreamHandler) and not isinstance(handler, logging.FileHandler):
             handler.addFilter(_DropReportLines())
+    # and MLflow's system-metrics monitor says "started" / "stopping" / "terminated" on INFO
+    logging.getLogger("mlflow.system_metrics").setLevel(logging.WARNING)
 
 
 class WorkerLoop:
     def __init__(self, config: dict[str, Any]) -> None:
         self.cfg = Config.model_validate(config["cfg"])
-        self.spec = config["run"]
-        torch.set_num_threads(max(int(self.spec.get("cpus_per_worker", 1)), 1))
+        self.spec = RunSpec.model_validate(config["run"])  # the driver filled name and storage
+        torch.set_num_threads(max(int(self.spec.cpus_per_worker), 1))
         context = ray.train.get_context()
         self.rank, self.world_size = context.get_world_rank(), context.get_world_size()
         self.device = ray.train.torch.get_device()
@@ -84,20 +88,18 @@ class WorkerLoop:
             self.tracker.end("FINISHED")
 
     def _start_tracking(self) -> None:
-        uri = self.spec.get("tracking_uri")
-        if not uri:
+        spec = self.spec
+        if not spec.tracking_uri:
             return
-        self.tracker = RunTracker(uri, experiment=self.spec.get("experiment", "occprophet"),
-                                  system_metrics=self.spec.get("system_metrics", True))
+        self.tracker = RunTracker(spec.tracking_uri, experiment=spec.experiment,
+                                  system_metrics=spec.system_metrics)
         assigned = ray.get_runtime_context().get_assigned_resources()  # what Ray scheduled us on
-        tags = {"occprophet.storage": self.spec.get("storage", ""),
-                "occprophet.workers": str(self.world_size),
+        tags = {"occprophet.storage": spec.storage, "occprophet.workers": str(self.world_size),
                 "occprophet.worker_resources": format_resources(dict(sorted(assigned.items()))),
-                **self.spec.get("tags", {})}
-        self.tracker.start(self.spec["name"], self.cfg, tags=tags,
-                           parent_run_id=self.spec.get("parent_run_id"))
+                **spec.tags}
+        self.tracker.start(spec.name, self.cfg, tags=tags, parent_run_id=spec.parent_run_id)
         self.tracker.log_config(self.cfg)
-        if self.resumed_from is None and self.spec.get("log_profile", True):
+        if self.resumed_from is None and spec.log_profile:
             from ..profiling import profile
             self.tracker.log_profile(profile(self.cfg))
         if self.resumed_from is not None:
@@ -140,7 +142,7 @@ class WorkerLoop:
                 if self.tracker is not None:
                     self.tracker.log_metrics(metrics, step)
                 if step % r.val_every != 0 and step != total:
-                    ray.train.report(metrics)
+                    self._report(metrics)
                 watch = Stopwatch()
             if step % r.val_every == 0 or step == total:
                 self._validate_and_checkpoint(stats)
@@ -174,8 +176,14 @@ class WorkerLoop:
             r.save(tmp, extra_meta={"metrics": {k: v for k, v in values.items()
                                                 if isinstance(v, (int, float))}})
             checkpoint = ray.train.Checkpoint.from_directory(tmp) if self.rank == 0 else None
-            ray.train.report({**{f"train/{k}": v for k, v in stats.items()}, **values},
-                             checkpoint=checkpoint, checkpoint_dir_name=f"checkpoint_step={step:07d}")
+            self._report({**{f"train/{k}": v for k, v in stats.items()}, **values},
+                         checkpoint=checkpoint, checkpoint_dir_name=f"checkpoint_step={step:07d}")
+
+    def _report(self, metrics: dict[str, Any], **kwargs: Any) -> None:
+        """``ray.train.report``; rank 0 adds the id of its MLflow run (the driver's summary)."""
+        if self.tracker is not None:
+            metrics = {**metrics, RUN_ID_KEY: self.tracker.run_id}
+        ray.train.report(metrics, **kwargs)
 
     def _log_example(self, example: dict, step: int) -> None:
         from ..viz import forecast_figure

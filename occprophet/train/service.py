@@ -12,45 +12,20 @@ import hashlib
 import json
 import math
 import os
-import sys
 import time
 from pathlib import Path
-from typing import Any, Literal
-
-from pydantic import BaseModel, ConfigDict, Field
+from typing import Any
 
 from ..config import Config
 from ..metric_keys import SCORE_METRIC
-from ..tracking import check_tracking, first_line, latest_run_by_name, ray_tags, resolve_tracking_uri
+from ..tracking import check_tracking, ray_tags, resolve_tracking_uri
 from .resources import MOCK_GPU, worker_resources
+from .run_spec import RUN_ID_KEY, RunSpec
 
 #: quiet, deterministic Ray defaults for our processes (users can override in the environment)
 RAY_ENV_DEFAULTS = {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_USAGE_STATS_ENABLED": "0",
                     "RAY_TRAIN_ENABLE_PRINT_PATCH": "0"}  # progress lines once, not twice
 
-
-
-class RunSpec(BaseModel):
-    """How and where a training run executes (the Config says *what* is trained)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    name: str | None = None  # default: <preset>-<digest of the config>
-    workers: int = Field(1, ge=1)
-    cpus_per_worker: float = Field(1, gt=0)
-    gpus_per_worker: float = Field(0, ge=0)
-    mock_gpu: bool = False  # request GPUs as the MOCK_GPU resource and train on CPU
-    placement_strategy: Literal["PACK", "SPREAD", "STRICT_PACK", "STRICT_SPREAD"] = "PACK"
-    storage: str = "outputs/ray"
-    tracking_uri: str | None = None  # default: sqlite:///<cwd>/mlflow.db
-    experiment: str = "occprophet"
-    address: str | None = None  # Ray cluster; None: RAY_ADDRESS or an embedded local Ray
-    max_failures: int = Field(3, ge=0)
-    parent_run_id: str | None = None  # MLflow parent (sweeps)
-    log_profile: bool = True
-    system_metrics: bool = True  # MLflow system metrics (CPU, memory, GPU with pynvml)
-    tags: dict[str, str] = Field(default_factory=dict)  # extra MLflow tags of the run
-    verbose: bool = False  # Ray Train's INFO logs (one line per report) on the console too
 
 
 def default_run_name(cfg: Config) -> str:
@@ -111,11 +86,9 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None):
 
     name = spec.name or default_run_name(cfg)
     storage = str(Path(spec.storage).expanduser().resolve()) if "://" not in spec.storage else spec.storage
-    env = dict(RAY_ENV_DEFAULTS)
-    if spec.tracking_uri:
-        env["MLFLOW_TRACKING_URI"] = spec.tracking_uri  # explicit: never a per-worker default DB
+    # the tracking URI travels in the spec only: the workers use exactly the driver's store
     loop_config = {"cfg": cfg.model_dump(mode="json"),
-                   "run": {**spec.model_dump(), "name": name, "storage": storage}}
+                   "run": spec.model_copy(update={"name": name, "storage": storage}).model_dump()}
     return TorchTrainer(
         train_loop_per_worker,
         train_loop_config=loop_config,
@@ -131,7 +104,7 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None):
                                                checkpoint_score_order="max"),
             callbacks=[StopOnPermanentError(), *(callbacks or [])],
             logging_config=LoggingConfig(log_level="INFO" if spec.verbose else "WARNING"),
-            worker_runtime_env={"env_vars": env}),
+            worker_runtime_env={"env_vars": dict(RAY_ENV_DEFAULTS)}),
     )
 
 
@@ -154,13 +127,7 @@ def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
     scored = [(c, m) for c, m in (getattr(result, "best_checkpoints", None) or [])
               if isinstance(m.get(SCORE_METRIC), (int, float)) and m[SCORE_METRIC] == m[SCORE_METRIC]]
     best = max(scored, key=lambda cm: cm[1][SCORE_METRIC]) if scored else None
-    try:
-        run = latest_run_by_name(spec.tracking_uri, spec.experiment, spec.name)
-    except Exception as err:  # noqa: BLE001 - the store went away during training (degraded
-        # tracking, see occprophet.tracking): the trained checkpoints still get their summary
-        print(f"warning: MLflow run {spec.name!r} not looked up in {spec.tracking_uri}: "
-              f"{type(err).__name__}: {first_line(err)}", file=sys.stderr, flush=True)
-        run = None
+    run_id = metrics.get(RUN_ID_KEY)  # rank 0 reports the run it tracks
     return {
         "name": spec.name,
         "storage": str(Path(result.path)) if result.path else None,
@@ -170,7 +137,7 @@ def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
         "latest_checkpoint": result.checkpoint.path if result.checkpoint else None,
         "best_checkpoint": best[0].path if best else None,
         "tracking_uri": spec.tracking_uri,
-        "mlflow_run_id": run.info.run_id if run is not None else None,
+        "mlflow_run_id": run_id,
         "error": repr(result.error) if result.error else None,
     }
 
