@@ -144,7 +144,7 @@ def _train_overrides(args: argparse.Namespace) -> list[str]:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from .train.service import format_summary, run_training
+    from .train.driver import format_summary, run_training
 
     cfg = load_config(args.preset, _train_overrides(args))
     summary = run_training(cfg, _run_spec(args))
@@ -211,7 +211,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     # refuse a baseline that cannot take a model before loading or downloading anything
     check_source(args.baseline, bool(args.checkpoint or args.run_id))
     if args.checkpoint or args.run_id:
-        from .train.runner import load_model
+        from .train.steps import load_model
 
         path = args.checkpoint or _download_best_checkpoint(args)
         model, cfg, _meta = load_model(path, device)
@@ -438,7 +438,7 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as err:  # CheckpointError, TrackingError: say what, not a traceback
         from .tracking import TrackingError
         from .train.failures import PermanentTrainingError
-        from .train.runner import CheckpointError
+        from .train.steps import CheckpointError
         if isinstance(err, (CheckpointError, TrackingError, PermanentTrainingError)):
             print(f"occprophet: error: {err}", file=sys.stderr)
             return 2

@@ -10,7 +10,7 @@ from collections.abc import Callable
 
 from .config import load_config
 from .tracking import download_artifact_dir
-from .train.service import RunSpec
+from .train.driver import RunSpec
 
 #: the paper's complexity figures, printed next to ours (params M, MACs G)
 PAPER_COMPLEXITY = {
@@ -35,7 +35,7 @@ def demo_schedule(cfg, minutes: float, workers: int) -> dict[str, int]:
     """
     import math
 
-    from .train.runner import schedule_steps
+    from .train.steps import schedule_steps
 
     if not minutes > 0:
         raise ValueError(f"--minutes must be > 0, got {minutes}")
@@ -74,8 +74,8 @@ def run_demo(preset: str, overrides: list[str], minutes: float | None, spec: Run
     from .evaluate import baseline_lines, compare_with_baselines, format_comparison, save_summary
     from .profiling import profile
     from .metric_keys import SCORE_METRIC
-    from .train.runner import load_model
-    from .train.service import format_summary, run_training
+    from .train.steps import load_model
+    from .train.driver import format_summary, run_training
     from .viz import curve_figure, save_figure
 
     log("== complexity of the paper configurations (meta device, no memory used)")

@@ -93,7 +93,7 @@ def score_sources(cfg: Config, sources: Sequence[str], split: str = "val", *, mo
                     if MODEL in metrics:
                         metrics[MODEL].update_logits(logits, on_device["occupancy"])
                     if OWN_PRESENT in metrics:
-                        from .train.runner import predicted_labels
+                        from .train.steps import predicted_labels
                         present = predicted_labels(logits[0, PRESENT_SLOT:PRESENT_SLOT + 1],
                                                    target.shape[-3:])
                         metrics[OWN_PRESENT].update_labels(static_world(present, cfg), target)

@@ -189,7 +189,7 @@ def test_depth_supervision_adds_no_parameters_or_macs():
 
 
 def test_train_step_and_validate_with_depth_loss():
-    from occprophet.train.runner import TrainRunner
+    from occprophet.train.steps import TrainRunner
 
     cfg = load_config("cpu-smoke", {"loss.depth_weight": 3.0, "data.train_sequences": 2,
                                     "data.val_sequences": 1, "train.max_steps": 1})

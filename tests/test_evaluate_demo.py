@@ -16,7 +16,7 @@ from occprophet.data import build_dataset, collate
 from occprophet.evaluate import (COMPARED_BASELINES, compare_with_baselines, evaluate,
                                  format_comparison, save_summary, score_sources, verdict)
 from occprophet.metrics import OccupancyMetric
-from occprophet.train.runner import TrainRunner, load_model, predicted_labels
+from occprophet.train.steps import TrainRunner, load_model, predicted_labels
 
 GMO3 = ("iou_c", "iou_f", "iou_f_pooled")
 
@@ -197,8 +197,8 @@ def test_demo_after_training_writes_summary_and_curve(checkpoint, tmp_path, monk
 
     from occprophet import profiling
     from occprophet.tracking import check_tracking, resolve_tracking_uri
-    from occprophet.train import service
-    from occprophet.train.runner import SCORE_METRIC
+    from occprophet.train import driver as service
+    from occprophet.train.steps import SCORE_METRIC
 
     monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     monkeypatch.chdir(tmp_path)

@@ -23,7 +23,7 @@ from occprophet.config import load_config
 from occprophet.data import collate
 from occprophet.evaluate import gmo_scores, score_sources
 from occprophet.metrics import OccupancyMetric
-from occprophet.train.runner import TrainRunner
+from occprophet.train.steps import TrainRunner
 
 #: memorising 2 sequences: no augmentation in the synthetic world, so each step sees one of them
 MEMORISE = {"data.train_sequences": 2, "data.val_sequences": 2, "train.max_steps": 280,

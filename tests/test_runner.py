@@ -7,7 +7,7 @@ import torch
 
 from occprophet.config import load_config
 from occprophet.data.sampler import ShardedEpochSampler
-from occprophet.train.runner import CheckpointError, TrainRunner, load_model, read_checkpoint
+from occprophet.train.steps import CheckpointError, TrainRunner, load_model, read_checkpoint
 
 SMALL = {"data.train_sequences": 6, "data.val_sequences": 2, "train.max_steps": 4,
          "train.warmup_iters": 2, "train.batch_size": 2}

@@ -91,7 +91,7 @@ def test_no_import_circle_even_through_function_level_imports():
 
 def test_the_scan_sees_function_level_imports():
     graph = import_graph()
-    assert "occprophet.train.service" in graph["occprophet.cli"]  # imported inside cmd_train
+    assert "occprophet.train.driver" in graph["occprophet.cli"]  # imported inside cmd_train
 
 
 def test_modules_and_classes_stay_small():

@@ -20,7 +20,7 @@ from occprophet.sweep import (SweepPlan, SweepSettings, SweepSpecError, build_ta
                               run_sweep, to_csv, to_markdown)
 from occprophet.sweep.run import fitting_trials, trial_resources
 from occprophet.tracking import PARENT_TAG, STARTS_TAG, RunTracker
-from occprophet.train.service import RunSpec, start_local_ray
+from occprophet.train.driver import RunSpec, start_local_ray
 
 REPO = Path(__file__).resolve().parents[1]
 SPACES = REPO / "tune_spaces"

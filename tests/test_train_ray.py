@@ -15,7 +15,7 @@ from mlflow import MlflowClient
 
 from occprophet.config import load_config
 from occprophet.train.failures import PermanentTrainingError
-from occprophet.train.service import RunSpec, run_training, start_local_ray
+from occprophet.train.driver import RunSpec, run_training, start_local_ray
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-b")]  # see pyproject: one Ray cluster per group
 

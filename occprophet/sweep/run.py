@@ -27,7 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from ..tracking import PARENT_TAG, RunTracker, check_tracking, find_runs, resolve_tracking_uri
 from ..train.preflight import check_data
 from ..train.resources import MOCK_GPU, format_resources, worker_resources
-from ..train.service import RunSpec, build_trainer, init_ray
+from ..train.driver import RunSpec, build_trainer, init_ray
 from .report import build_table, publish_table
 from .spec import SweepPlan, SweepSpecError
 from .tags import LABEL_TAG, PARAM_TAG_PREFIX, ROLE_TAG, SEED_TAG, STOPPED_TAG, SWEEP_TAG, VARIANT_TAG
@@ -191,7 +191,7 @@ def _variant_configs(plan: SweepPlan) -> list:
 
 def _validations(cfg, workers: int) -> int:
     """Validation points of a trial's budget (ASHA's max_t)."""
-    from ..train.runner import schedule_steps
+    from ..train.steps import schedule_steps
 
     _, total, val_every = schedule_steps(cfg.train, cfg.data.train_sequences // workers)
     return math.ceil(total / val_every)

@@ -1,1 +1,8 @@
-"""Training: optimiser and schedule (the official recipe), the loop, and its Ray wrapper."""
+"""Training: the steps without Ray, what each Ray worker runs, and the driver that starts them.
+
+* :mod:`.steps`: the loop's state (model, optimizer, RNG, best score) and its train / validate steps;
+* :mod:`.worker`: the function every Ray Train worker runs around them (restore, report, track);
+* :mod:`.driver`: checks, Ray, ``TorchTrainer.fit`` and the run's summary;
+* :mod:`.run_spec`: how and where a run executes, typed, from the CLI to the workers;
+* :mod:`.optim` (the official recipe), :mod:`.resources`, :mod:`.preflight`, :mod:`.failures`.
+"""

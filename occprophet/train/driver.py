@@ -1,7 +1,7 @@
 """The driver side of a training run: check tracking, start or join Ray, fit, summarise.
 
 ``run_training`` builds one ``ray.train.torch.TorchTrainer`` (Train V2) whose workers run
-:func:`occprophet.train.loop.train_loop_per_worker`.  The run's identity is ``(storage, name)``:
+:func:`occprophet.train.worker.train_loop_per_worker`.  The run's identity is ``(storage, name)``:
 re-running with the same pair resumes from the latest checkpoint, and a worker that dies is
 restarted from it (``FailureConfig``).
 """
@@ -82,7 +82,7 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None):
     from ray.train.torch import TorchTrainer
 
     from .failures import StopOnPermanentError
-    from .loop import train_loop_per_worker
+    from .worker import train_loop_per_worker
 
     name = spec.name or default_run_name(cfg)
     storage = str(Path(spec.storage).expanduser().resolve()) if "://" not in spec.storage else spec.storage

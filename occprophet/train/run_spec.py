@@ -1,8 +1,8 @@
 """How and where a training run executes: the one typed spec from the CLI to the workers.
 
-The driver (:mod:`.service`) fills it once (run name, absolute storage, resolved tracking URI,
+The driver (:mod:`.driver`) fills it once (run name, absolute storage, resolved tracking URI,
 its Ray tags) and ships it in the loop config; each worker validates it once
-(:class:`occprophet.train.loop.WorkerLoop`) and reads typed fields, never restated defaults.
+(:class:`occprophet.train.worker.WorkerLoop`) and reads typed fields, never restated defaults.
 """
 
 from __future__ import annotations

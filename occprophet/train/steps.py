@@ -2,7 +2,7 @@
 
 :class:`TrainRunner` owns everything a checkpoint must hold (model, optimizer, scheduler, grad
 scaler, step, epoch, best score, every rank's RNG state) and the two operations of the loop:
-``train_step`` and ``validate``.  ``occprophet.train.loop`` drives it inside Ray Train workers;
+``train_step`` and ``validate``.  ``occprophet.train.worker`` drives it inside Ray Train workers;
 tests drive it directly.
 """
 

@@ -23,7 +23,7 @@ from ..tracking import RunTracker
 from ..metric_keys import SCORE_METRIC
 from .resources import format_resources
 from .run_spec import RUN_ID_KEY, RunSpec
-from .runner import Stopwatch, TrainRunner
+from .steps import Stopwatch, TrainRunner
 
 
 def train_loop_per_worker(config: dict[str, Any]) -> None:
