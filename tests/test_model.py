@@ -6,7 +6,8 @@ import torch
 
 from occprophet.config import load_config
 from occprophet.data.batch import random_batch
-from occprophet.model import COMPONENT_VARIANTS, build_model
+from occprophet.model import build_model
+from occprophet.sweep.spec import COMPONENT_VARIANTS
 from occprophet.model.losses import occupancy_loss
 from occprophet.train.optim import build_optimizer, build_scheduler, class_weight_at, lr_factor
 

@@ -15,7 +15,7 @@ import yaml
 from mlflow import MlflowClient
 
 from occprophet.config import load_config
-from occprophet.model.variants import COMPONENT_VARIANTS
+from occprophet.sweep.spec import COMPONENT_VARIANTS
 from occprophet.sweep import (SweepPlan, SweepSettings, SweepSpecError, build_table, load_spec,
                               run_sweep, to_csv, to_markdown)
 from occprophet.sweep.run import fitting_trials, trial_resources

@@ -1,6 +1,6 @@
 """Models: OccProphet and the OCFNet baseline behind one builder."""
 
 from .occprophet import OccupancyForecaster, build_model
-from .variants import COMPONENT_VARIANTS, REPRESENTATIONS
+from .variants import REPRESENTATIONS
 
-__all__ = ["COMPONENT_VARIANTS", "REPRESENTATIONS", "OccupancyForecaster", "build_model"]
+__all__ = ["REPRESENTATIONS", "OccupancyForecaster", "build_model"]

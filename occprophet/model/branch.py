@@ -3,8 +3,8 @@
 The official model builds two of these with identical architecture and separate weights; they
 share only the image side and F_motion.  Each component can be switched off for the paper's
 component ablation ("w/o All" = observer off, linear forecaster, refiner off).  The spatial
-representation (E4A by default; BEV/TPV styles later) is injected as a factory so the branch
-does not depend on any one of them.
+representation (E4A by default, or the BEV / TPV styles of :mod:`.styles`; chosen in
+:mod:`.variants`) is injected as a factory so the branch does not depend on any one of them.
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """The variants the paper's ablation tables sweep, as data.
 
-``COMPONENT_VARIANTS`` names the rows of the component table as config overrides;
 ``REPRESENTATIONS`` maps ``model.representation`` to the module family used for the Observer and
-the Refiner.  Sweeps and tests refer to these names; nothing else spells them out.
+the Refiner.  Sweeps and tests refer to these names; nothing else spells them out.  (The rows of
+the component table are the sweep spec ``tune_spaces/components.yaml``; as overrides:
+``occprophet.sweep.spec.COMPONENT_VARIANTS``.)
 """
 
 from __future__ import annotations
@@ -14,15 +15,6 @@ from torch import nn
 from ..config import ModelConfig
 from .e4a import make_e4a_factory
 from .styles import make_bev_factory, make_tpv_factory
-
-#: paper Table "Effectiveness of each component" (R18); "no-all" = a single linear layer
-COMPONENT_VARIANTS: dict[str, dict[str, object]] = {
-    "full": {},
-    "no-observer": {"model.observer": False},
-    "no-forecaster": {"model.forecaster": "linear"},
-    "no-refiner": {"model.refiner": False},
-    "no-all": {"model.observer": False, "model.forecaster": "linear", "model.refiner": False},
-}
 
 #: paper Table "representation styles" (R18 + linear forecaster): bev / tpv / e4a
 REPRESENTATIONS: dict[str, Callable[..., Callable[[int, int], nn.Module]]] = {

@@ -297,6 +297,18 @@ class SweepPlan(BaseModel):
                     raise SweepSpecError(f"{where}: space.{key} value {value!r}: {err}") from err
 
 
+#: the sweep specs of the paper's tables (a source checkout's tune_spaces/, not package data)
+TUNE_SPACES = Path(__file__).resolve().parents[2] / "tune_spaces"
+
+
+def __getattr__(name: str) -> Any:
+    """``COMPONENT_VARIANTS``: the component table's rows as config overrides, read from
+    ``tune_spaces/components.yaml`` when first asked for (the spec is the one place they live)."""
+    if name == "COMPONENT_VARIANTS":
+        return {v.name: dict(v.set) for v in load_spec(TUNE_SPACES / "components.yaml").variants}
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 def load_spec(path: str | Path) -> SweepSpec:
     """Read and validate a sweep spec; errors name the file, the key and the value."""
     path = Path(path)
