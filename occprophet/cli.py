@@ -156,7 +156,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from .sweep import SweepPlan, SweepSettings, load_spec, run_sweep
-    from .sweep.report import complexity_table, plan_rows
+    from .sweep.report import complexity_table, format_sweep_summary, plan_rows
 
     plan = SweepPlan(spec=load_spec(args.spec), source=args.spec,
                      preset=args.preset, overrides=_train_overrides(args), only=args.only,
@@ -173,13 +173,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
         print(complexity_table(plan))
         return 0
     summary = run_sweep(plan, settings)
-    from .sweep import to_markdown
-    print(to_markdown(summary["table"]))
-    print(f"sweep {summary['name']}: {summary['status']}, {summary['trials']} trial(s) in "
-          f"{summary['wall_s']} s; table {summary['files'].get('markdown')}; MLflow parent run "
-          f"{summary['parent_run_id']} ({summary['tracking_uri']})")
-    for error in summary["errors"]:
-        print(f"  trial error: {error}")
+    print(format_sweep_summary(summary))
     if args.json:
         print(json.dumps({k: v for k, v in summary.items() if k != "table"}, indent=2, default=str))
     return {"FINISHED": 0, "KILLED": 130}.get(summary["status"], 1)
@@ -239,20 +233,10 @@ def _download_best_checkpoint(args: argparse.Namespace) -> str:
 
 
 def cmd_mlflow_ui(args: argparse.Namespace) -> int:
-    from .tracking import (check_port_free, existing_experiment_id, mlflow_ui_command,
-                           mlflow_ui_url, resolve_tracking_uri, serve_ui)
+    from .tracking import open_dashboard, resolve_tracking_uri
 
-    uri = resolve_tracking_uri(args.mlflow_uri)
-    command = mlflow_ui_command(uri, host=args.host, port=args.port)
-    url = mlflow_ui_url(args.host, args.port, existing_experiment_id(uri))
-    _log("$ " + " ".join(command))
-    if args.print_only:
-        print(" ".join(command))
-        _log(f"then open {url}")
-        return 0
-    check_port_free(args.host, args.port)
-    _log(f"starting the MLflow UI on {args.host}:{args.port} (it answers after it loaded the store)")
-    return serve_ui(command, args.host, args.port, url, log=lambda msg: print(msg, flush=True))
+    return open_dashboard(resolve_tracking_uri(args.mlflow_uri), args.host, args.port,
+                          print_only=args.print_only, log=_log)
 
 
 def cmd_mlflow_server(args: argparse.Namespace) -> int:

@@ -244,6 +244,15 @@ def publish_table(table: dict[str, Any], directory: str | Path, client=None,
     return {k: str(v) for k, v in paths.items()}
 
 
+def format_sweep_summary(summary: dict[str, Any]) -> str:
+    """The table of a finished sweep, one line on where it all is, and each trial error."""
+    lines = [to_markdown(summary["table"]),
+             f"sweep {summary['name']}: {summary['status']}, {summary['trials']} trial(s) in "
+             f"{summary['wall_s']} s; table {summary['files'].get('markdown')}; MLflow parent run "
+             f"{summary['parent_run_id']} ({summary['tracking_uri']})"]
+    return "\n".join(lines + [f"  trial error: {error}" for error in summary["errors"]])
+
+
 # ------------------------------------------------------------- a plan, before it runs
 
 def complexity_table(plan) -> str:

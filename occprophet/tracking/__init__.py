@@ -20,7 +20,7 @@ from .runs import (DEFAULT_EXPERIMENT, download_artifact_dir, find_runs, latest_
                    log_evaluation)
 from .tags import PARENT_TAG, RUN_NAME_TAG, STARTS_TAG, default_tags, ray_tags, variant_of
 from .ui import (check_port_free, existing_experiment_id, mlflow_ui_command, mlflow_ui_url,
-                 serve_ui)
+                 open_dashboard, serve_ui)
 from .uri import DB_NAME, check_tracking, resolve_tracking_uri, sqlite_path
 
 __all__ = [
@@ -29,4 +29,5 @@ __all__ = [
     "default_tags", "sqlite_path", "mlflow_ui_url", "existing_experiment_id", "check_port_free",
     "serve_ui", "first_line", "ray_tags", "DEFAULT_EXPERIMENT", "DB_NAME", "PARENT_TAG",
     "RUN_NAME_TAG", "STARTS_TAG", "TERMINAL_STATUSES", "download_artifact_dir", "log_evaluation",
+    "open_dashboard",
 ]

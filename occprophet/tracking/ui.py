@@ -89,6 +89,22 @@ def check_port_free(host: str, port: int) -> None:
                 "--port N") from None
 
 
+def open_dashboard(uri: str, host: str, port: int, print_only: bool,
+                   log: Callable[[str], None]) -> int:
+    """``occprophet mlflow-ui``: serve the dashboard of ``uri`` until Ctrl-C (``print_only``: say
+    the command and the address, start nothing); a busy port is refused before anything starts."""
+    command = mlflow_ui_command(uri, host=host, port=port)
+    url = mlflow_ui_url(host, port, existing_experiment_id(uri))
+    log("$ " + " ".join(command))
+    if print_only:
+        print(" ".join(command))
+        log(f"then open {url}")
+        return 0
+    check_port_free(host, port)
+    log(f"starting the MLflow UI on {host}:{port} (it answers after it loaded the store)")
+    return serve_ui(command, host, port, url, log=lambda msg: print(msg, flush=True))
+
+
 def serve_ui(command: list[str], host: str, port: int, url: str, log: Callable[[str], None],
              timeout_s: float = 180.0) -> int:
     """Run the dashboard ``command`` until it exits or Ctrl-C; say ``url`` once it answers.
