@@ -1,4 +1,4 @@
-"""The driver side of a training run: check tracking, start or join Ray, fit, summarise.
+"""The driver side of a training run: check data and tracking, start or join Ray, fit, summarise.
 
 ``run_training`` builds one ``ray.train.torch.TorchTrainer`` (Train V2) whose workers run
 :func:`occprophet.train.worker.train_loop_per_worker`.  The run's identity is ``(storage, name)``:
@@ -25,7 +25,6 @@ from .run_spec import RUN_ID_KEY, RunSpec
 #: quiet, deterministic Ray defaults for our processes (users can override in the environment)
 RAY_ENV_DEFAULTS = {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_USAGE_STATS_ENABLED": "0",
                     "RAY_TRAIN_ENABLE_PRINT_PATCH": "0"}  # progress lines once, not twice
-
 
 
 def default_run_name(cfg: Config) -> str:
