@@ -12,13 +12,14 @@ import hashlib
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any
 
 from ..config import Config
 from ..metric_keys import SCORE_METRIC
-from ..tracking import check_tracking, ray_tags, resolve_tracking_uri
+from ..tracking import check_tracking, first_line, ray_tags, resolve_tracking_uri
 from .resources import MOCK_GPU, worker_resources
 from .run_spec import RUN_ID_KEY, RunSpec
 
@@ -127,6 +128,13 @@ def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
               if isinstance(m.get(SCORE_METRIC), (int, float)) and m[SCORE_METRIC] == m[SCORE_METRIC]]
     best = max(scored, key=lambda cm: cm[1][SCORE_METRIC]) if scored else None
     run_id = metrics.get(RUN_ID_KEY)  # rank 0 reports the run it tracks
+    if run_id:
+        try:  # the store is still there (tracking may have degraded during training)
+            from mlflow import MlflowClient
+            MlflowClient(spec.tracking_uri).get_run(run_id)
+        except Exception as err:  # noqa: BLE001 - the trained checkpoints still get their summary
+            print(f"warning: MLflow run {spec.name!r} not looked up in {spec.tracking_uri}: "
+                  f"{type(err).__name__}: {first_line(err)}", file=sys.stderr, flush=True)
     return {
         "name": spec.name,
         "storage": str(Path(result.path)) if result.path else None,
