@@ -112,11 +112,11 @@ def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
     """Train ``cfg`` as ``spec`` says and return a summary (also printed by the CLI)."""
     spec = spec.model_copy(update={"tracking_uri": resolve_tracking_uri(spec.tracking_uri),
                                    "name": spec.name or default_run_name(cfg)})
-    from .failures import fit
     from .preflight import check_data
 
     check_data(cfg)  # on the driver, not in every worker after Ray started
     check_tracking(spec.tracking_uri)  # fail now, not after an hour of training
+    from .failures import fit  # Ray and the model: imported once the checks passed
     init_ray(spec.address, mock_gpus=math.ceil(spec.workers * spec.gpus_per_worker) if spec.mock_gpu else 0)
     # the driver's Ray tags: the workers cannot see the job submission id
     spec = spec.model_copy(update={"tags": {**ray_tags(), **spec.tags}})
