@@ -70,6 +70,20 @@ def _guarded(method: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+def start_system_metrics(run_id: str, interval_s: float, resumed: bool, uri: str) -> Any:
+    """MLflow's system-metrics monitor on ``run_id`` at ``uri``, started; None without psutil."""
+    try:
+        from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
+        monitor = SystemMetricsMonitor(run_id, sampling_interval=interval_s, resume_logging=resumed,
+                                       tracking_uri=uri)
+        monitor.start()
+        return monitor
+    except Exception as err:  # noqa: BLE001 - e.g. psutil missing: run without system metrics
+        log.warning("MLflow: system metrics disabled for run %s: %s (install psutil, and "
+                    "pynvml for GPU metrics)", run_id, first_line(err))
+        return None
+
+
 class RunTracker:
     """One MLflow run of a training job (rank 0).  See the module docstring for the rules.
 
@@ -143,19 +157,9 @@ class RunTracker:
         self.run_id = run_id
         self._ended = False
         if self.system_metrics:
-            self._start_monitor()
+            self._monitor = start_system_metrics(run_id, self.system_metrics_interval_s,
+                                                 self.resumed, self.uri)
         return run_id
-
-    def _start_monitor(self) -> None:
-        try:
-            from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
-            self._monitor = SystemMetricsMonitor(self.run_id, sampling_interval=self.system_metrics_interval_s,
-                                                 resume_logging=self.resumed, tracking_uri=self.uri)
-            self._monitor.start()
-        except Exception as err:  # noqa: BLE001 - e.g. psutil missing: run without system metrics
-            self._monitor = None
-            log.warning("MLflow: system metrics disabled for run %s: %s (install psutil, and "
-                        "pynvml for GPU metrics)", self.run_id, first_line(err))
 
     def end(self, status: str = "FINISHED") -> None:
         """Stop system metrics and mark the run terminated (best effort, never raises)."""
@@ -176,6 +180,9 @@ class RunTracker:
         except Exception as err:  # noqa: BLE001
             if self.healthy:
                 self._degrade("end()", err)
+
+    def _log_params(self, params: Mapping[str, str]) -> None:
+        log_batches(self.client, self.run_id, params=params)
 
     def _degrade(self, where: str, err: BaseException) -> None:
         self.healthy = False
