@@ -15,24 +15,10 @@ import sys
 
 import yaml
 
+from .cli_data import add_data_verb
+from .cli_help import EPILOG, MLFLOW_URI_HELP, PRODUCT, VerbParser, add_config_args, add_verb, log
 from .config import ConfigError, list_presets, load_config, preset_description
-
-#: the paper's complexity figures, printed next to ours (params M, MACs G)
-PAPER_COMPLEXITY = {
-    "paper-nuscenes": (82.0, 1985.0),
-    "paper-r18 (linear forecaster = paper E4A row)": (67.0, 1737.0),
-    "ocfnet-nuscenes": (370.0, 6434.0),
-}
-
-
-def _add_config_args(p: argparse.ArgumentParser, default: str = "cpu-smoke") -> None:
-    p.add_argument("--preset", default=default, help=f"named config ({', '.join(list_presets())})")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config value, e.g. --set model.forecaster=linear (repeatable)")
-
-
-def _log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
+from .demo import DEMO_NOMINAL_MINUTES, demo_schedule  # noqa: F401 - demo_schedule: tests import it here
 
 
 def cmd_presets(args: argparse.Namespace) -> int:
@@ -58,7 +44,7 @@ def cmd_profile(args: argparse.Namespace) -> int:
         if args.threads:
             torch.set_num_threads(args.threads)
         report["measured"] = measure(cfg, device=args.device, iters=args.iters, warmup=args.warmup,
-                                     train_step=not args.forward_only, progress=_log)
+                                     train_step=not args.forward_only, progress=log)
     if args.json:
         print(json.dumps(report, indent=None if args.compact else 2))
     else:
@@ -85,146 +71,28 @@ def format_profile(report: dict) -> str:
     return "\n".join(lines)
 
 
-#: the wall-clock budget the demo presets' schedules are sized for (cpu-demo: 2 epochs on 2 cores)
-DEMO_NOMINAL_MINUTES = 15
-
-
-def demo_schedule(cfg, minutes: float, workers: int) -> dict[str, int]:
-    """``train.max_steps`` / ``train.val_every`` for a ``minutes`` training budget.
-
-    The resolved schedule (``schedule_steps`` at ``train_sequences // workers`` samples per rank)
-    is taken to fill ``DEMO_NOMINAL_MINUTES``: ``max_steps = round(total * minutes / nominal)``,
-    and ``val_every`` is chosen so the run validates as often as the nominal one does
-    (``ceil(total / val_every)`` times, the last at the final step).  Deterministic: nothing is
-    timed.
-    """
-    import math
-
-    from .train.runner import schedule_steps
-
-    if not minutes > 0:
-        raise ValueError(f"--minutes must be > 0, got {minutes}")
-    _, total, val_every = schedule_steps(cfg.train, cfg.data.train_sequences // max(workers, 1))
-    max_steps = max(1, round(total * minutes / DEMO_NOMINAL_MINUTES))
-    validations = max(1, math.ceil(total / val_every))
-    return {"max_steps": max_steps, "val_every": max(1, math.ceil(max_steps / validations)),
-            "validations": validations, "nominal_steps": total, "nominal_val_every": val_every}
-
-
-def _demo_checkpoint(summary: dict) -> tuple[str, str]:
-    """(directory, where it came from) of the run's best weights: the MLflow ``best_checkpoint``
-    artifact, else Ray's best checkpoint (tracking degraded)."""
-    if summary.get("mlflow_run_id"):
-        try:
-            path = _download_best_checkpoint(argparse.Namespace(
-                run_id=summary["mlflow_run_id"], mlflow_uri=summary["tracking_uri"]))
-            return path, f"MLflow run {summary['mlflow_run_id']} artifact best_checkpoint"
-        except Exception as err:  # noqa: BLE001 - fall back to Ray's copy, say so
-            _log(f"warning: best_checkpoint artifact not downloaded ({type(err).__name__}: {err})")
-    if summary.get("best_checkpoint"):
-        return summary["best_checkpoint"], "Ray best checkpoint (no MLflow artifact)"
-    raise ValueError("the run has no best checkpoint to evaluate (no validation scored)")
-
-
 def cmd_demo(args: argparse.Namespace) -> int:
     """Profile the paper configurations, train cpu-demo on Ray, compare with the baselines."""
     import os
-    import time
-    from pathlib import Path
 
-    import torch
-    from mlflow import MlflowClient
-
-    from .evaluate import baseline_lines, compare_with_baselines, format_comparison, save_summary
-    from .profiling import cached_profile
-    from .train.runner import SCORE_METRIC, load_model
-    from .train.service import format_summary, run_training
-    from .viz import curve_figure, save_figure
+    from .demo import run_demo
 
     if args.minutes is not None and (args.max_steps is not None or args.epochs is not None):
         raise ValueError("--minutes sets the schedule itself; drop --max-steps / --epochs")
-    _log("== complexity of the paper configurations (meta device, no memory used)")
-    rows = [("paper-nuscenes", []), ("paper-r18 (linear forecaster = paper E4A row)",
-                                      ["model.forecaster=linear"]), ("ocfnet-nuscenes", [])]
-    print(f"{'config':48s} {'params M':>9s} {'paper':>6s} {'MACs G':>8s} {'paper':>6s}")
-    for label, sets in rows:
-        r = cached_profile(load_config(label.split()[0], sets))
-        p_params, p_macs = PAPER_COMPLEXITY[label]
-        print(f"{label:48s} {r['params_m']:9.1f} {p_params:6.0f} {r['macs_g']:8.0f} {p_macs:6.0f}")
-
     if args.workers is None:
         args.workers = max(1, min(2, os.cpu_count() or 1))
-    overrides = _train_overrides(args)
-    cfg = load_config(args.preset, overrides)
-    if args.minutes is not None:
-        plan = demo_schedule(cfg, args.minutes, args.workers)
-        cfg = load_config(args.preset, overrides + [f"train.max_steps={plan['max_steps']}",
-                                                    f"train.val_every={plan['val_every']}"])
-        print(f"--minutes {args.minutes:g}: train.max_steps={plan['max_steps']} "
-              f"train.val_every={plan['val_every']} ({plan['validations']} validation(s); the "
-              f"schedule's {plan['nominal_steps']} steps, validating every "
-              f"{plan['nominal_val_every']}, are sized for {DEMO_NOMINAL_MINUTES} min)")
-    _log(f"== training {cfg.preset} on the {cfg.data.dataset} world with {args.workers} Ray worker(s)")
-    summary = run_training(cfg, _run_spec(args))
-    print(format_summary(summary))
-    if summary.get("error"):
-        return 1
-
-    checkpoint, origin = _demo_checkpoint(summary)
-    device = "cuda" if torch.cuda.is_available() else "cpu"
-    model, _, meta = load_model(checkpoint, device)
-    n = cfg.data.val_sequences
-    _log(f"== the best checkpoint (step {meta.get('step')}, {origin}) and the baselines on the "
-         f"same {n} val sequences, one pass")
-    started = time.perf_counter()
-    result = compare_with_baselines(cfg, model, limit=n, progress=_log, device=device,
-                                    prefix=cfg.train.val_limit)
-    result.update({"steps": summary.get("steps"), "checkpoint_step": meta.get("step"),
-                   "checkpoint": origin, "mlflow_run_id": summary.get("mlflow_run_id"),
-                   "minutes": args.minutes, "train_wall_s": summary.get("wall_s"),
-                   "eval_wall_s": round(time.perf_counter() - started, 1)})
-    out = Path.cwd() / "outputs" / "demo"
-    path = save_summary(result, out / "summary.json")
-    print()
-    print(format_comparison(result))
-
-    # the curve: in-training validation (first val_limit sequences) against the baselines on the
-    # same sequences when the pass took that prefix, else on all N
-    curve_block = result.get("at_prefix") or result
-    where = (f"the first {curve_block['val_sequences']} val sequences (in-training validation)"
-             if "at_prefix" in result else f"{curve_block['val_sequences']} val sequences")
-    history, client = [], None
-    if summary.get("mlflow_run_id"):
-        client = MlflowClient(summary["tracking_uri"])
-        history = sorted((m.step, m.value) for m in
-                         client.get_metric_history(summary["mlflow_run_id"], SCORE_METRIC))
-    curve = curve_figure({"OccProphet ~IoU_f (GMO)": history}, baseline_lines(curve_block),
-                         title=f"{cfg.preset}: ~IoU_f GMO on {where}", ylabel="~IoU_f GMO (%)")
-    save_figure(curve, out / "curve.png")
-    if client is not None:
-        client.log_figure(summary["mlflow_run_id"], curve, "demo/curve.png")
-    print(f"\nvalidation ~IoU_f GMO on {where}; baselines there: " +
-          "  ".join(f"{k} {v:.2f}" for k, v in baseline_lines(curve_block).items()))
-    if "at_prefix" in result:  # the same weights on the same sequences: should match the curve
-        best = summary.get("metrics", {}).get("best/score")
-        rescored = result["at_prefix"]["model"]["iou_f_pooled"]
-        print("best checkpoint re-scored there: ~IoU_f "
-              + ("-" if rescored is None else f"{rescored:.2f}")
-              + f" (in training: {'-' if best is None else f'{best:.2f}'})")
-    print(f"{'step':>6s} {'~IoU_f':>8s}")
-    for step, value in history:
-        print(f"{step:6d} {value:8.2f}")
-    dashboard = (f"   dashboard: occprophet mlflow-ui --mlflow-uri {summary['tracking_uri']}"
-                 if client is not None else "")
-    print(f"\nsummary: {path}\ncurve: {out / 'curve.png'}{dashboard}")
-    return 0
+    return run_demo(args.preset, _train_overrides(args), args.minutes, _run_spec(args), log=log)
 
 
 def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=None,
-                   help="Ray Train workers (DDP processes); train: 1, demo: up to 2")
-    p.add_argument("--cpus-per-worker", type=float, default=1)
-    p.add_argument("--gpus-per-worker", type=float, default=0)
+                   help="Ray Train workers (DDP processes) (default: train 1, demo up to 2, sweep "
+                   "the spec's)")
+    p.add_argument("--cpus-per-worker", type=float, default=1,
+                   help="CPUs Ray reserves per worker, also its torch threads (default: 1; sweep: "
+                   "the spec's)")
+    p.add_argument("--gpus-per-worker", type=float, default=0, help="GPUs per worker, 0: train on CPU (default: 0; "
+                   "sweep: the spec's)")
     p.add_argument("--mock-gpu", action="store_true",
                    help="request GPUs as the MOCK_GPU resource and train on CPU (CI, scheduling tests)")
     p.add_argument("--placement-strategy", default="PACK",
@@ -232,23 +100,31 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
                    help="how the workers spread over nodes (STRICT_SPREAD: one per node)")
     p.add_argument("--storage", default="outputs/ray", help="checkpoint root (shared by all nodes)")
     p.add_argument("--name", default=None, help="run name; same storage + name resumes")
-    p.add_argument("--mlflow-uri", default=None, help="tracking URI (default sqlite:///<cwd>/mlflow.db)")
+    p.add_argument("--mlflow-uri", default=None, help=MLFLOW_URI_HELP)
     p.add_argument("--experiment", default="occprophet", help="MLflow experiment")
     p.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS or local)")
     p.add_argument("--max-failures", type=int, default=3, help="worker restarts from checkpoint")
+    p.add_argument("--verbose", action="store_true",
+                   help="also show Ray Train's INFO logs (a line per reported result)")
     length = p.add_mutually_exclusive_group()
-    length.add_argument("--max-steps", type=int, default=None)
-    length.add_argument("--epochs", type=int, default=None)
+    length.add_argument("--max-steps", type=int, default=None,
+                        help="optimizer steps to train (default: the preset's schedule)")
+    length.add_argument("--epochs", type=int, default=None,
+                        help="epochs to train instead of --max-steps (default: the preset's)")
 
 
-def _run_spec(args: argparse.Namespace):
-    from .train.service import RunSpec
+def _run_spec(args: argparse.Namespace, resources: bool = True):
+    """The RunSpec of the run flags (``resources=False``: a sweep's template of every trial)."""
+    from .train.run_spec import RunSpec
 
-    return RunSpec(name=args.name, workers=args.workers or 1, cpus_per_worker=args.cpus_per_worker,
-                   gpus_per_worker=args.gpus_per_worker, mock_gpu=args.mock_gpu,
-                   placement_strategy=args.placement_strategy, storage=args.storage,
+    spec = RunSpec(mock_gpu=args.mock_gpu, placement_strategy=args.placement_strategy,
                    tracking_uri=args.mlflow_uri, experiment=args.experiment, address=args.address,
-                   max_failures=args.max_failures)
+                   max_failures=args.max_failures, verbose=args.verbose)
+    if not resources:
+        return spec
+    return spec.model_copy(update={"name": args.name, "workers": args.workers or 1,
+                                   "cpus_per_worker": args.cpus_per_worker,
+                                   "gpus_per_worker": args.gpus_per_worker, "storage": args.storage})
 
 
 def _train_overrides(args: argparse.Namespace) -> list[str]:
@@ -261,7 +137,7 @@ def _train_overrides(args: argparse.Namespace) -> list[str]:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from .train.service import format_summary, run_training
+    from .train.driver import format_summary, run_training
 
     cfg = load_config(args.preset, _train_overrides(args))
     summary = run_training(cfg, _run_spec(args))
@@ -273,61 +149,27 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 def cmd_sweep(args: argparse.Namespace) -> int:
     from .sweep import SweepPlan, SweepSettings, load_spec, run_sweep
+    from .sweep.report import complexity_table, format_sweep_summary, plan_rows
 
     plan = SweepPlan(spec=load_spec(args.spec), source=args.spec,
                      preset=args.preset, overrides=_train_overrides(args), only=args.only,
                      seeds=args.seeds, samples=args.samples)
     settings = SweepSettings(
-        name=args.name, storage=args.storage, tracking_uri=args.mlflow_uri,
-        experiment=args.experiment, address=args.address, max_concurrent=args.max_concurrent,
+        name=args.name, storage=args.storage, max_concurrent=args.max_concurrent,
         resume=args.resume, workers=args.workers, cpus_per_worker=args.cpus_per_worker,
-        gpus_per_worker=args.gpus_per_worker, mock_gpu=args.mock_gpu,
-        max_failures=args.max_failures)
+        gpus_per_worker=args.gpus_per_worker, run=_run_spec(args, resources=False))
     plan.check()
     if args.print_plan:
-        print(json.dumps(_sweep_plan_rows(plan), indent=2))
+        print(json.dumps(plan_rows(plan), indent=2))
         return 0
     if args.profile:
-        print(_sweep_complexity(plan))
+        print(complexity_table(plan))
         return 0
     summary = run_sweep(plan, settings)
-    from .sweep import to_markdown
-    print(to_markdown(summary["table"]))
-    print(f"sweep {summary['name']}: {summary['status']}, {summary['trials']} trial(s) in "
-          f"{summary['wall_s']} s; table {summary['files'].get('markdown')}; MLflow parent run "
-          f"{summary['parent_run_id']} ({summary['tracking_uri']})")
-    for error in summary["errors"]:
-        print(f"  trial error: {error}")
+    print(format_sweep_summary(summary))
     if args.json:
         print(json.dumps({k: v for k, v in summary.items() if k != "table"}, indent=2, default=str))
     return {"FINISHED": 0, "KILLED": 130}.get(summary["status"], 1)
-
-
-def _sweep_complexity(plan) -> str:
-    """Params / MACs of every row at the sweep's preset (meta device), next to the paper's."""
-    from .profiling import cached_profile
-
-    lines = [f"{plan.spec.name} at {plan.preset or plan.spec.preset} (counted on the meta device)",
-             f"{'variant':24s} {'params M':>9s} {'paper':>6s} {'MACs G':>9s} {'paper':>6s}"]
-    for variant in plan.trial_variants:
-        report = cached_profile(plan.trial_config(variant.name, plan.trial_seeds[0]))
-        paper = {k: f"{variant.paper[k]:.0f}" if k in variant.paper else "-"
-                 for k in ("params_m", "macs_g")}
-        lines.append(f"{variant.display:24s} {report['params_m']:9.3f} {paper['params_m']:>6s} "
-                     f"{report['macs_g']:9.1f} {paper['macs_g']:>6s}")
-    return "\n".join(lines)
-
-
-def _sweep_plan_rows(plan) -> list[dict]:
-    """Every grid trial's variant, seed and the config values it changes (--print-plan)."""
-    base = plan.trial_config(seed=plan.trial_seeds[0]).to_flat_dict()
-    rows = []
-    for variant in plan.trial_variants or [None]:
-        for seed in plan.trial_seeds:
-            flat = plan.trial_config(variant.name if variant else None, seed).to_flat_dict()
-            rows.append({"variant": variant.name if variant else "(searched)", "seed": seed,
-                         "changes": {k: v for k, v in flat.items() if base.get(k) != v}})
-    return rows
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -356,25 +198,20 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     # refuse a baseline that cannot take a model before loading or downloading anything
     check_source(args.baseline, bool(args.checkpoint or args.run_id))
     if args.checkpoint or args.run_id:
-        from .train.runner import load_model
+        from .train.steps import load_model
 
         path = args.checkpoint or _download_best_checkpoint(args)
         model, cfg, _meta = load_model(path, device)
-        if args.overrides or args.preset_given:
-            cfg = cfg.model_validate({**cfg.model_dump(mode="json"),
-                                      **_data_only(load_config(args.preset, args.overrides))})
+        if args.overrides or args.preset_given:  # score the checkpoint on that data (split, world)
+            data = load_config(args.preset, args.overrides).data.model_dump(mode="json")
+            cfg = cfg.model_validate({**cfg.model_dump(mode="json"), "data": data})
     else:
         cfg = load_config(args.preset, args.overrides)
     result = evaluate(cfg, args.split, baseline=args.baseline, model=model, limit=args.limit,
-                      device=device, progress=_log)
+                      device=device, progress=log)
     if args.log_mlflow and args.run_id:
-        from mlflow import MlflowClient
-
-        from .tracking import resolve_tracking_uri
-        client = MlflowClient(resolve_tracking_uri(args.mlflow_uri))
-        for key, value in result["metrics"].items():
-            if isinstance(value, float) and value == value:  # NaN (empty class) is not logged
-                client.log_metric(args.run_id, f"eval/{args.split}/{key}", value)
+        from .tracking import log_evaluation, resolve_tracking_uri
+        log_evaluation(resolve_tracking_uri(args.mlflow_uri), args.run_id, args.split, result["metrics"])
     if args.json:
         print(json.dumps(result, indent=2))
     else:
@@ -382,32 +219,17 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _data_only(cfg) -> dict:
-    """The data group of a config: which split/world to score a checkpoint on."""
-    return {"data": cfg.data.model_dump(mode="json")}
-
-
 def _download_best_checkpoint(args: argparse.Namespace) -> str:
-    import mlflow
+    from .tracking import download_artifact_dir, resolve_tracking_uri
 
-    from .tracking import resolve_tracking_uri
-
-    uri = resolve_tracking_uri(args.mlflow_uri)
-    return mlflow.artifacts.download_artifacts(run_id=args.run_id, artifact_path="best_checkpoint",
-                                               tracking_uri=uri)
+    return download_artifact_dir(args.run_id, "best_checkpoint", resolve_tracking_uri(args.mlflow_uri))
 
 
 def cmd_mlflow_ui(args: argparse.Namespace) -> int:
-    import subprocess
+    from .tracking import open_dashboard, resolve_tracking_uri
 
-    from .tracking import mlflow_ui_command, resolve_tracking_uri
-
-    command = mlflow_ui_command(resolve_tracking_uri(args.mlflow_uri), host=args.host, port=args.port)
-    _log("$ " + " ".join(command))
-    if args.print_only:
-        print(" ".join(command))
-        return 0
-    return subprocess.call(command)
+    return open_dashboard(resolve_tracking_uri(args.mlflow_uri), args.host, args.port,
+                          print_only=args.print_only, log=log)
 
 
 def cmd_mlflow_server(args: argparse.Namespace) -> int:
@@ -418,57 +240,26 @@ def cmd_mlflow_server(args: argparse.Namespace) -> int:
     # the server replaces this process (exec) unless --print-only; the password is never shown
     command = run_server(args.backend_store_uri or os.environ.get(BACKEND_ENV, ""),
                          args.artifacts_destination, host=args.host, port=args.port,
-                         workers=args.workers, print_only=args.print_only, log=_log)
+                         workers=args.workers, print_only=args.print_only, log=log)
     print(command)
     return 0
 
 
-def cmd_data(args: argparse.Namespace) -> int:
-    cfg = load_config(args.preset, args.overrides)
-    if args.data_verb == "bench":
-        from .data.bench import bench
-        report = bench(cfg, n=args.sequences, split=args.split)
-        print(json.dumps(report) if args.json else
-              "\n".join(f"{k:28s} {v}" for k, v in report.items()))
-    elif args.data_verb == "synth":
-        from .data.export import export_synthetic
-        out = export_synthetic(cfg, args.out, sequences=args.sequences, split=args.split,
-                               jpeg_quality=args.jpeg_quality, jpeg_chroma=args.jpeg_chroma,
-                               label_formats=tuple(args.labels), write_instance="ragged" in args.labels)
-        print(json.dumps(out, indent=2, default=str) if isinstance(out, dict) else out)
-    elif args.data_verb == "prepare":
-        from .data.prepare import PrepareOptions, prepare
-        options = PrepareOptions(root=args.root, out=args.out, version=args.version, dataset=args.dataset,
-                                 classes=args.classes, depth=args.depth, ragged=args.ragged,
-                                 address=args.address, workers=args.workers, splits_file=args.splits,
-                                 pace_s=args.pace_s)
-        manifest = prepare(cfg, options, log=_log)
-        if args.json:
-            print(json.dumps(manifest, sort_keys=True))
-        failed = sum(c["failed_scenes"] for c in manifest["splits"].values())
-        return 1 if failed else 0
-    elif args.data_verb == "show":
-        from .data.synthetic import SyntheticDataset, show
-        dataset = SyntheticDataset(cfg, split=args.split, debug=True)
-        for index in args.index:
-            written = show(dataset[index], cfg, f"{args.out}/{args.split}-{index:05d}")
-            _log(f"sequence {index}: {written}")
-    return 0
-
-
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="occprophet", description=__doc__.split("\n")[0])
-    sub = parser.add_subparsers(dest="verb", required=True)
+    parser = VerbParser(prog="occprophet", description=PRODUCT, epilog=EPILOG)
+    sub = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
 
-    p = sub.add_parser("presets", help="list the named configurations")
+    p = add_verb(sub, "presets", "list the named configurations")
     p.set_defaults(fn=cmd_presets)
 
-    p = sub.add_parser("config", help="print a resolved configuration as YAML")
-    _add_config_args(p)
+    p = add_verb(sub, "config", "print a resolved configuration as YAML (default preset cpu-smoke; "
+                 "--preset cpu-demo shows what train runs)")
+    add_config_args(p)
     p.set_defaults(fn=cmd_config)
 
-    p = sub.add_parser("profile", help="params, MACs/FLOPs per component; --measure for latency")
-    _add_config_args(p, default="paper-nuscenes")
+    p = add_verb(sub, "profile", "params, MACs/FLOPs per component; --measure for latency (default "
+                 "preset paper-nuscenes)")
+    add_config_args(p, default="paper-nuscenes")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--compact", action="store_true", help="with --json: one line")
     p.add_argument("--measure", action="store_true",
@@ -480,13 +271,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--forward-only", action="store_true", help="skip the train-step measurement")
     p.set_defaults(fn=cmd_profile)
 
-    p = sub.add_parser("train", help="train on Ray Train (DDP), tracked in MLflow")
-    _add_config_args(p, default="cpu-demo")
+    p = add_verb(sub, "train", "train on Ray Train (DDP), tracked in MLflow (default preset "
+                 "cpu-demo)")
+    add_config_args(p, default="cpu-demo")
     _add_run_args(p)
     p.add_argument("--json", action="store_true", help="also print the summary as JSON")
     p.set_defaults(fn=cmd_train)
 
-    p = sub.add_parser("sweep", help="a Ray Tune sweep of a tune_spaces/*.yaml table, in MLflow")
+    p = add_verb(sub, "sweep", "a Ray Tune sweep of a tune_spaces/*.yaml table, in MLflow (the "
+                 "spec names its preset)")
     p.add_argument("spec", help="sweep spec, e.g. tune_spaces/components.yaml")
     p.add_argument("--preset", default=None, help="replace the spec's preset (e.g. cpu-demo; the "
                    "preset then keeps its own schedule)")
@@ -507,97 +300,57 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="also print the summary as JSON")
     p.set_defaults(fn=cmd_sweep)
 
-    p = sub.add_parser("report", help="rebuild a sweep's table (markdown, CSV, plot) from MLflow")
+    p = add_verb(sub, "report", "rebuild a sweep's table (markdown, CSV, plot) from MLflow")
     p.add_argument("--sweep-run", required=True, help="the sweep's MLflow parent run id")
-    p.add_argument("--mlflow-uri", default=None)
+    p.add_argument("--mlflow-uri", default=None, help=MLFLOW_URI_HELP)
     p.add_argument("--out", default=None, help="directory (default ./sweep-report-<sweep>)")
     p.add_argument("--log-mlflow", action="store_true", help="also log the table to the parent run")
     p.set_defaults(fn=cmd_report)
 
-    p = sub.add_parser("evaluate", help="metric JSON of a checkpoint, an MLflow run or a baseline")
-    _add_config_args(p, default="cpu-demo")
+    p = add_verb(sub, "evaluate", "metrics of a checkpoint, an MLflow run or a baseline (default "
+                 "preset cpu-demo)")
+    add_config_args(p, default="cpu-demo")
     source = p.add_mutually_exclusive_group()
     source.add_argument("--checkpoint", help="checkpoint directory (full or weights-only)")
     source.add_argument("--run-id", help="MLflow run id: evaluates its best_checkpoint artifact")
     p.add_argument("--baseline", default=None, help="all-free, static-world, oracle-static-world, "
-                   "constant-velocity; static-world alone copies the ground-truth present, with "
-                   "--checkpoint / --run-id the model's own present (no other baseline takes a model)")
-    p.add_argument("--split", default="val", choices=["train", "val"])
+                   "constant-velocity; static-world alone is oracle-static-world (the ground-truth "
+                   "present copied forward), with --checkpoint / --run-id it copies the model's own "
+                   "present (static-world-own-present; no other baseline takes a model)")
+    p.add_argument("--split", default="val", choices=["train", "val"], help="split to score")
     p.add_argument("--limit", type=int, default=None, help="first N sequences only")
-    p.add_argument("--device", default=None)
-    p.add_argument("--mlflow-uri", default=None)
+    p.add_argument("--device", default=None, help="torch device (default: cpu)")
+    p.add_argument("--mlflow-uri", default=None, help=MLFLOW_URI_HELP)
     p.add_argument("--log-mlflow", action="store_true", help="with --run-id: log the metrics to it")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(fn=cmd_evaluate)
 
-    p = sub.add_parser("data", help="prepare (raw nuScenes/Lyft -> Cam4DOcc data, on Ray); the synthetic "
-                       "world: synth (write Cam4DOcc layout), bench, show")
-    data_sub = p.add_subparsers(dest="data_verb", required=True)
-    q = data_sub.add_parser("prepare", help="raw nuScenes / Lyft -> Cam4DOcc info pickles, labels (compact, "
-                            "--ragged) and --depth targets, one Ray task per scene; restartable")
-    _add_config_args(q, default="paper-nuscenes")  # the label grid and frame counts
-    q.add_argument("--root", required=True, help="raw dataset root (holds <version>/*.json, samples/ ...)")
-    q.add_argument("--out", default=None, help="output directory, local or shared (default: --root)")
-    q.add_argument("--version", default=None, help="table folder: v1.0-trainval (default), v1.0-mini, "
-                   "v1.0-test, ...; lyft: train_data (default)")
-    q.add_argument("--dataset", default="nuscenes", choices=["nuscenes", "lyft"])
-    q.add_argument("--classes", default="gmo", choices=["gmo", "mmo"],
-                   help="gmo: one movable class (Cam4DOcc V1.1); mmo: 8 classes (V1.2)")
-    q.add_argument("--depth", action="store_true", help="also per-camera sparse LiDAR depth targets")
-    q.add_argument("--ragged", action="store_true", help="also upstream's ragged segmentation/instance/flow files")
-    q.add_argument("--address", default=None, help="Ray cluster address (default: an embedded local Ray)")
-    q.add_argument("--workers", type=int, default=None, help="scene tasks in flight (default: all cluster CPUs)")
-    q.add_argument("--splits", default=None, metavar="FILE",
-                   help='JSON {"train": [scene names], "val": [...]} for versions without a built-in split')
-    q.add_argument("--pace-s", type=float, default=0.0, help=argparse.SUPPRESS)  # restart tests: sleep per window
-    q.add_argument("--json", action="store_true", help="print the manifest as one JSON line")
-    q.set_defaults(fn=cmd_data)
-    for verb, text in (("synth", "write N sequences in the Cam4DOcc on-disk layout"),
-                       ("bench", "sequences per second per worker (of the cache at data.root when set)"),
-                       ("show", "pictures of sequences (cameras, labels over 7 frames, flow)")):
-        q = data_sub.add_parser(verb, help=text)
-        _add_config_args(q, default="cpu-demo")
-        q.add_argument("--split", default="train", choices=["train", "val"])
-        if verb in ("synth", "show"):
-            q.add_argument("--out", required=True, help="output directory")
-        if verb == "show":
-            q.add_argument("--index", type=int, nargs="+", default=[0])
-        else:
-            q.add_argument("--sequences", type=int, default=20)
-        if verb == "synth":
-            q.add_argument("--jpeg-quality", type=int, default=98, help="JPEG quality (default 98)")
-            q.add_argument("--jpeg-chroma", choices=["444", "420"], default="444",
-                           help="chroma subsampling; 420 (with --jpeg-quality 95) decodes ~2x faster: "
-                                "a training cache")
-            q.add_argument("--labels", nargs="+", choices=["ragged", "compact"], default=["ragged", "compact"],
-                           help="label files: Cam4DOcc's ragged npz (6.5 MB a paper-size window) and/or "
-                                "our compact one (12 kB; all a training cache needs)")
-        q.add_argument("--json", action="store_true")
-        q.set_defaults(fn=cmd_data)
+    add_data_verb(sub)
 
-    p = sub.add_parser("mlflow-ui", help="open the MLflow dashboard on loopback")
-    p.add_argument("--mlflow-uri", default=None)
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=5000)
+    p = add_verb(sub, "mlflow-ui", "serve the MLflow dashboard on loopback, in its model-training "
+                 "view")
+    p.add_argument("--mlflow-uri", default=None, help=MLFLOW_URI_HELP)
+    p.add_argument("--host", default="127.0.0.1", help="bind address (0.0.0.0: every interface)")
+    p.add_argument("--port", type=int, default=5000, help="port of the dashboard")
     p.add_argument("--print-only", action="store_true", help="print the command, do not run it")
     p.set_defaults(fn=cmd_mlflow_ui)
 
-    p = sub.add_parser("mlflow-server", help="team MLflow server: database backend store, "
-                       "artifacts served through it")
+    p = add_verb(sub, "mlflow-server", "team MLflow server: database backend store, "
+              "artifacts served through it")
     p.add_argument("--backend-store-uri", default=None,
                    help="SQLAlchemy URI, e.g. postgresql://USER:PASSWORD@HOST:5432/DB "
                    "(default: $MLFLOW_BACKEND_STORE_URI)")
     p.add_argument("--artifacts-destination", default="./mlartifacts",
                    help="artifact store the server proxies: a directory or s3://bucket/prefix")
     p.add_argument("--host", default="127.0.0.1", help="bind address (0.0.0.0: every interface)")
-    p.add_argument("--port", type=int, default=5000)
+    p.add_argument("--port", type=int, default=5000, help="port of the server")
     p.add_argument("--workers", type=int, default=None, help="server processes (MLflow default: 4)")
     p.add_argument("--print-only", action="store_true",
                    help="print the command (password hidden); check and start nothing")
     p.set_defaults(fn=cmd_mlflow_server)
 
-    p = sub.add_parser("demo", help="quickstart main job: profile, train cpu-demo, compare baselines")
-    _add_config_args(p, default="cpu-demo")
+    p = add_verb(sub, "demo", "quickstart main job: profile, train cpu-demo, compare baselines")
+    add_config_args(p, default="cpu-demo")
     _add_run_args(p)
     p.add_argument("--minutes", type=float, default=None,
                    help=f"training budget: scales the preset's steps and validation interval "
@@ -608,7 +361,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # say it with the verb's usage, not the top-level one
+        getattr(args, "verb_parser", parser).error(f"unrecognized arguments: {' '.join(unknown)}")
     args.preset_given = "--preset" in argv
     try:
         return args.fn(args)
@@ -623,8 +379,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except RuntimeError as err:  # CheckpointError, TrackingError: say what, not a traceback
         from .tracking import TrackingError
-        from .train.runner import CheckpointError
-        if isinstance(err, (CheckpointError, TrackingError)):
+        from .train.failures import PermanentTrainingError
+        from .train.steps import CheckpointError
+        if isinstance(err, (CheckpointError, TrackingError, PermanentTrainingError)):
             print(f"occprophet: error: {err}", file=sys.stderr)
             return 2
         raise

@@ -17,6 +17,8 @@ from typing import Any
 
 import yaml
 
+from .tags import LABEL_TAG, PARAM_TAG_PREFIX, SEED_TAG, STOPPED_TAG, VARIANT_TAG
+
 #: (column, MLflow key of the child run, kind): final validation values of GMO
 METRICS = (("IoU_c", "val/iou_c/gmo"), ("IoU_f", "val/iou_f/gmo"), ("~IoU_f", "val/iou_f_pooled/gmo"))
 
@@ -57,7 +59,6 @@ def build_table(uri: str, parent_run_id: str) -> dict[str, Any]:
     """The table of the sweep whose MLflow parent run is ``parent_run_id``."""
     from mlflow import MlflowClient
 
-    from .run import LABEL_TAG, SEED_TAG, STOPPED_TAG, VARIANT_TAG
 
     client = MlflowClient(uri)
     parent = client.get_run(parent_run_id)
@@ -87,9 +88,9 @@ def build_table(uri: str, parent_run_id: str) -> dict[str, Any]:
             "params_m": _float(params.get("complexity.params_m")),
             "macs_g": _float(params.get("complexity.macs_g")),
             "run_ids": [r.info.run_id for r in runs],
-            "searched": {k.removeprefix("occprophet.sweep_param."): v
+            "searched": {k.removeprefix(PARAM_TAG_PREFIX): v
                          for k, v in (first.data.tags.items() if first is not None else [])
-                         if k.startswith("occprophet.sweep_param.")},
+                         if k.startswith(PARAM_TAG_PREFIX)},
             "paper": variants.get(variant, {}).get("paper", {}),
         }
         for column, key in METRICS:
@@ -241,3 +242,41 @@ def publish_table(table: dict[str, Any], directory: str | Path, client=None,
         for path in paths.values():
             client.log_artifact(run_id, str(path), "table")
     return {k: str(v) for k, v in paths.items()}
+
+
+def format_sweep_summary(summary: dict[str, Any]) -> str:
+    """The table of a finished sweep, one line on where it all is, and each trial error."""
+    lines = [to_markdown(summary["table"]),
+             f"sweep {summary['name']}: {summary['status']}, {summary['trials']} trial(s) in "
+             f"{summary['wall_s']} s; table {summary['files'].get('markdown')}; MLflow parent run "
+             f"{summary['parent_run_id']} ({summary['tracking_uri']})"]
+    return "\n".join(lines + [f"  trial error: {error}" for error in summary["errors"]])
+
+
+# ------------------------------------------------------------- a plan, before it runs
+
+def complexity_table(plan) -> str:
+    """Params / MACs of every row at the sweep's preset (meta device), next to the paper's."""
+    from ..profiling import cached_profile
+
+    lines = [f"{plan.spec.name} at {plan.preset or plan.spec.preset} (counted on the meta device)",
+             f"{'variant':24s} {'params M':>9s} {'paper':>6s} {'MACs G':>9s} {'paper':>6s}"]
+    for variant in plan.trial_variants:
+        report = cached_profile(plan.trial_config(variant.name, plan.trial_seeds[0]))
+        paper = {k: f"{variant.paper[k]:.0f}" if k in variant.paper else "-"
+                 for k in ("params_m", "macs_g")}
+        lines.append(f"{variant.display:24s} {report['params_m']:9.3f} {paper['params_m']:>6s} "
+                     f"{report['macs_g']:9.1f} {paper['macs_g']:>6s}")
+    return "\n".join(lines)
+
+
+def plan_rows(plan) -> list[dict]:
+    """Every grid trial's variant, seed and the config values it changes (--print-plan)."""
+    base = plan.trial_config(seed=plan.trial_seeds[0]).to_flat_dict()
+    rows = []
+    for variant in plan.trial_variants or [None]:
+        for seed in plan.trial_seeds:
+            flat = plan.trial_config(variant.name if variant else None, seed).to_flat_dict()
+            rows.append({"variant": variant.name if variant else "(searched)", "seed": seed,
+                         "changes": {k: v for k, v in flat.items() if base.get(k) != v}})
+    return rows

@@ -22,40 +22,48 @@ import time
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..tracking import PARENT_TAG, RunTracker, check_tracking, find_runs, resolve_tracking_uri
-from ..train.service import (MOCK_GPU, RunSpec, build_trainer, format_resources, init_ray,
-                             worker_env, worker_resources)
+from ..train.preflight import check_data
+from ..train.resources import MOCK_GPU, format_resources, worker_resources
+from ..train.driver import RunSpec, build_trainer, init_ray, worker_env
+from .report import build_table, publish_table
 from .spec import SweepPlan, SweepSpecError
+from .tags import LABEL_TAG, PARAM_TAG_PREFIX, ROLE_TAG, SEED_TAG, STOPPED_TAG, SWEEP_TAG, VARIANT_TAG
 
-ROLE_TAG = "occprophet.role"  # "sweep" on the parent run
-SWEEP_TAG = "occprophet.sweep"  # the sweep name, on parent and children
-VARIANT_TAG = "occprophet.sweep_variant"
-LABEL_TAG = "occprophet.sweep_label"
-SEED_TAG = "occprophet.sweep_seed"
-STOPPED_TAG = "occprophet.sweep_stopped_early"
 SPEC_ARTIFACT = "sweep.yaml"
 
 
 class SweepSettings(BaseModel):
-    """Where and how a sweep runs (the plan says what its trials train)."""
+    """Where and how a sweep runs (the plan says what its trials train).
+
+    ``run`` is the template of every trial's Train run (tracking, Ray address, mock GPUs,
+    restarts, console); the sweep fills in each trial's name, storage and resources.  Its fields
+    may also be given flat, ``SweepSettings(tracking_uri=..., max_failures=0)``.
+    """
 
     model_config = ConfigDict(extra="forbid")
 
     name: str | None = None  # default: <spec>-<preset>-<digest of the plan>
     storage: str = "outputs/sweeps"
-    tracking_uri: str | None = None
-    experiment: str = "occprophet"
-    address: str | None = None
     max_concurrent: int | None = Field(None, ge=1)
     resume: bool = False
     workers: int | None = Field(None, ge=1)  # override the spec's resources
     cpus_per_worker: float | None = Field(None, gt=0)
     gpus_per_worker: float | None = Field(None, ge=0)
-    mock_gpu: bool = False
-    max_failures: int = Field(3, ge=0)  # per trial: worker restarts from its checkpoint
-    system_metrics: bool = True
+    run: RunSpec = Field(default_factory=RunSpec)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _flat_run_fields(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            flat = {k: data[k] for k in data if k in RunSpec.model_fields and k not in cls.model_fields}
+            if flat:
+                run = data.get("run") or {}
+                run = run.model_dump() if isinstance(run, RunSpec) else dict(run)
+                data = {k: v for k, v in data.items() if k not in flat} | {"run": {**run, **flat}}
+        return data
 
 
 class _Runtime(BaseModel):
@@ -104,20 +112,22 @@ def trial_identity(config: dict[str, Any], sweep_name: str) -> tuple[str, str, d
 
 def run_trial(config: dict[str, Any], runtime: _Runtime) -> None:
     """One Tune trial: compose the config, fit its ``TorchTrainer``, fail loudly on error."""
+    from ..train.failures import fit  # torch: only where a trial trains
+
     plan = runtime.plan
     params = {k: v for k, v in config.get("params", {}).items()}
     cfg = plan.trial_config(config.get("variant"), int(config["seed"]), params)
     name, variant, tags = trial_identity(config, runtime.sweep_name)
     if config.get("variant"):
         tags[LABEL_TAG] = plan.spec.variant(variant).display
-    tags.update({f"occprophet.sweep_param.{k}": str(v) for k, v in params.items()})
+    tags.update({f"{PARAM_TAG_PREFIX}{k}": str(v) for k, v in params.items()})
     tags[STOPPED_TAG] = "false"  # a resumed trial is no longer the stopped one
     spec = runtime.run.model_copy(update={
         "name": name, "parent_run_id": runtime.parent_run_id,
         "tags": {**runtime.run.tags, **tags}})
     trainer = build_trainer(cfg, spec, callbacks=[_validation_report_callback(plan.spec.metric)],
                             runtime_env=runtime.worker_env)
-    result = trainer.fit()
+    result = fit(trainer)
     if result.error is not None:  # Train V2 usually raises; be explicit when it does not
         raise result.error
 
@@ -177,9 +187,15 @@ def fitting_trials(need: dict[str, float], available: dict[str, float]) -> int:
     return int(min(math.floor(available.get(k, 0.0) / v + 1e-9) for k, v in need.items() if v > 0))
 
 
+def _variant_configs(plan: SweepPlan) -> list:
+    """Every grid row's config at the first seed (a searched sweep: its base config)."""
+    variants = [v.name for v in plan.trial_variants] if plan.spec.is_grid else [None]
+    return [plan.trial_config(variant, plan.trial_seeds[0]) for variant in variants]
+
+
 def _validations(cfg, workers: int) -> int:
     """Validation points of a trial's budget (ASHA's max_t)."""
-    from ..train.runner import schedule_steps
+    from ..train.steps import schedule_steps
 
     _, total, val_every = schedule_steps(cfg.train, cfg.data.train_sequences // workers)
     return math.ceil(total / val_every)
@@ -194,12 +210,12 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
     import ray
     from ray import tune
 
-    from .report import build_table, publish_table
-
     plan.check()  # every variant's config composes before anything starts
     spec = plan.spec
     name = settings.name or plan.default_name()
-    uri = resolve_tracking_uri(settings.tracking_uri)
+    uri = resolve_tracking_uri(settings.run.tracking_uri)
+    for cfg in _variant_configs(plan):  # on the driver, before Ray starts
+        check_data(cfg)
     check_tracking(uri)
     storage = str(Path(settings.storage).expanduser().resolve()) if "://" not in settings.storage \
         else settings.storage
@@ -214,19 +230,18 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
                              "(check --name, --storage and the spec/overrides, which fix the name)")
 
     res = spec.resources
-    run = RunSpec(
-        workers=settings.workers or res.workers,
-        cpus_per_worker=settings.cpus_per_worker or res.cpus_per_worker,
-        gpus_per_worker=res.gpus_per_worker if settings.gpus_per_worker is None
+    run = settings.run.model_copy(update={
+        "workers": settings.workers or res.workers,
+        "cpus_per_worker": settings.cpus_per_worker or res.cpus_per_worker,
+        "gpus_per_worker": res.gpus_per_worker if settings.gpus_per_worker is None
         else settings.gpus_per_worker,
-        mock_gpu=settings.mock_gpu, storage=f"{experiment_dir}/train_runs", tracking_uri=uri,
-        experiment=settings.experiment, max_failures=settings.max_failures,
-        system_metrics=settings.system_metrics)
+        "storage": f"{experiment_dir}/train_runs", "tracking_uri": uri})
+    experiment = run.experiment
     need = trial_resources(run, res.driver_cpus)
     combos = len(plan.trial_variants) * len(plan.trial_seeds) if spec.is_grid else plan.num_samples
-    mock = math.ceil(need.get(MOCK_GPU, 0) * combos) if settings.mock_gpu else 0
-    init_ray(settings.address, mock_gpus=mock)
-    local = not (settings.address or os.environ.get("RAY_ADDRESS"))
+    mock = math.ceil(need.get(MOCK_GPU, 0) * combos) if run.mock_gpu else 0
+    init_ray(run.address, mock_gpus=mock)
+    local = not (run.address or os.environ.get("RAY_ADDRESS"))
     fits = fitting_trials(need, ray.cluster_resources())
     if fits < 1:
         have = ray.cluster_resources()
@@ -239,7 +254,7 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
         _say(f"warning: {text}; waiting for the cluster to scale up{hint}")
     max_concurrent = settings.max_concurrent or spec.max_concurrent or max(fits, 1)
 
-    tracker = RunTracker(uri, settings.experiment, system_metrics=False)
+    tracker = RunTracker(uri, experiment, system_metrics=False)
     tracker.start(name, None, tags={ROLE_TAG: "sweep", SWEEP_TAG: name,
                                    "occprophet.sweep_spec": plan.source,
                                    "occprophet.storage": experiment_dir})
@@ -247,7 +262,7 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
     tracker.client.log_text(tracker.run_id, Path(plan.source).read_text(), SPEC_ARTIFACT)
     tracker.client.log_dict(tracker.run_id, plan.model_dump(mode="json"), "plan.json")
     runtime = _Runtime(plan=plan, sweep_name=name, run=run, parent_run_id=tracker.run_id,
-                       worker_env=worker_env(run))
+                       worker_env=worker_env())
     trainable = tune.with_resources(tune.with_parameters(run_trial, runtime=runtime),
                                     {"CPU": res.driver_cpus, "memory": res.driver_memory_mb * 2**20})
     first = plan.trial_config(plan.trial_variants[0].name if spec.is_grid else None,
@@ -275,7 +290,7 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
         status = "KILLED"
         raise
     finally:
-        _close_stopped_children(uri, settings.experiment, tracker.run_id)
+        _close_stopped_children(uri, experiment, tracker.run_id)
         wall = time.perf_counter() - start
         table = build_table(uri, tracker.run_id)
         written = publish_table(table, experiment_dir, tracker.client, tracker.run_id)

@@ -1,7 +1,7 @@
-"""The driver side of a training run: check tracking, start or join Ray, fit, summarise.
+"""The driver side of a training run: check data and tracking, start or join Ray, fit, summarise.
 
 ``run_training`` builds one ``ray.train.torch.TorchTrainer`` (Train V2) whose workers run
-:func:`occprophet.train.loop.train_loop_per_worker`.  The run's identity is ``(storage, name)``:
+:func:`occprophet.train.worker.train_loop_per_worker`.  The run's identity is ``(storage, name)``:
 re-running with the same pair resumes from the latest checkpoint, and a worker that dies is
 restarted from it (``FailureConfig``).
 """
@@ -15,12 +15,13 @@ import os
 import sys
 import time
 from pathlib import Path
-from typing import Any, Literal
-
-from pydantic import BaseModel, ConfigDict, Field
+from typing import Any
 
 from ..config import Config
-from ..tracking import _first_line, check_tracking, latest_run_by_name, resolve_tracking_uri
+from ..metric_keys import SCORE_METRIC
+from ..tracking import check_tracking, first_line, ray_tags, resolve_tracking_uri
+from .resources import MOCK_GPU, worker_resources
+from .run_spec import RUN_ID_KEY, RunSpec
 
 #: quiet, deterministic Ray defaults for our processes (users can override in the environment)
 RAY_ENV_DEFAULTS = {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_USAGE_STATS_ENABLED": "0",
@@ -29,46 +30,6 @@ RAY_ENV_DEFAULTS = {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_USAGE_ST
 #: and for a single-node Ray this process starts: no node of it is ever drained, so Ray Train's
 #: preemption watcher (one more actor per run, polling for node drains) has nothing to watch
 EMBEDDED_RAY_ENV_DEFAULTS = {**RAY_ENV_DEFAULTS, "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0"}
-
-#: the custom resource GPU requests become under ``mock_gpu`` (Ray's own Train benchmark does the
-#: same): the scheduling path of a GPU cluster runs on CPU machines, the workers train on CPU
-MOCK_GPU = "MOCK_GPU"
-
-
-class RunSpec(BaseModel):
-    """How and where a training run executes (the Config says *what* is trained)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    name: str | None = None  # default: <preset>-<digest of the config>
-    workers: int = Field(1, ge=1)
-    cpus_per_worker: float = Field(1, gt=0)
-    gpus_per_worker: float = Field(0, ge=0)
-    mock_gpu: bool = False  # request GPUs as the MOCK_GPU resource and train on CPU
-    placement_strategy: Literal["PACK", "SPREAD", "STRICT_PACK", "STRICT_SPREAD"] = "PACK"
-    storage: str = "outputs/ray"
-    tracking_uri: str | None = None  # default: sqlite:///<cwd>/mlflow.db
-    experiment: str = "occprophet"
-    address: str | None = None  # Ray cluster; None: RAY_ADDRESS or an embedded local Ray
-    max_failures: int = Field(3, ge=0)
-    parent_run_id: str | None = None  # MLflow parent (sweeps)
-    log_profile: bool = True
-    system_metrics: bool = True  # MLflow system metrics (CPU, memory, GPU with pynvml)
-    tags: dict[str, str] = Field(default_factory=dict)  # extra MLflow tags of the run
-
-
-def driver_tags() -> dict[str, str]:
-    """Ray job id and job submission id of this driver (workers cannot see the latter)."""
-    import ray
-
-    tags = {"ray_job_id": ray.get_runtime_context().get_job_id()}
-    try:
-        metadata = json.loads(os.environ.get("RAY_JOB_CONFIG_JSON_ENV_VAR", "{}")).get("metadata", {})
-    except ValueError:
-        metadata = {}
-    if metadata.get("job_submission_id"):
-        tags["ray_submission_id"] = metadata["job_submission_id"]
-    return tags
 
 
 def default_run_name(cfg: Config) -> str:
@@ -127,13 +88,12 @@ def start_local_ray(num_cpus: int, resources: dict[str, float] | None = None,
 _EMBEDDED_CLUSTERS: set[str] = set()
 
 
-def worker_env(spec: RunSpec) -> dict[str, Any]:
+def worker_env() -> dict[str, Any]:
     """The ``runtime_env`` of the training workers: the variables they must be given, if any.
 
     Workers of a cluster this process started inherited its environment, RAY_ENV_DEFAULTS
     included, so they need none: a ``runtime_env`` would make Ray spawn every worker through its
     runtime-env setup instead of taking a pre-started one (measured: 2-3x the actor start time).
-    The tracking URI travels in the loop config either way; the variable is for the user's code.
     Call it on the driver (a sweep's trials run in Ray workers, which do not know the cluster
     was embedded; they get the driver's answer).
     """
@@ -141,23 +101,7 @@ def worker_env(spec: RunSpec) -> dict[str, Any]:
 
     if ray.is_initialized() and ray.get_runtime_context().gcs_address in _EMBEDDED_CLUSTERS:
         return {}
-    env = dict(RAY_ENV_DEFAULTS)
-    if spec.tracking_uri:
-        env["MLFLOW_TRACKING_URI"] = spec.tracking_uri  # explicit: never a per-worker default DB
-    return {"env_vars": env}
-
-
-def worker_resources(spec: RunSpec) -> dict[str, float]:
-    """Ray resources of one training worker (GPUs as ``MOCK_GPU`` under ``spec.mock_gpu``)."""
-    resources = {"CPU": spec.cpus_per_worker}
-    if spec.gpus_per_worker:
-        resources[MOCK_GPU if spec.mock_gpu else "GPU"] = spec.gpus_per_worker
-    return resources
-
-
-def format_resources(resources: dict[str, float]) -> str:
-    """``{"CPU": 1.0, "MOCK_GPU": 1.0}`` -> ``"1 CPU, 1 MOCK_GPU"`` (tags and messages)."""
-    return ", ".join(f"{v:g} {k}" for k, v in resources.items())
+    return {"env_vars": dict(RAY_ENV_DEFAULTS)}
 
 
 def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None,
@@ -166,16 +110,17 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None,
 
     ``runtime_env``: the workers' (default: :func:`worker_env` computed here, on the driver).
     """
-    from ray.train import CheckpointConfig, FailureConfig, RunConfig, ScalingConfig
+    from ray.train import CheckpointConfig, FailureConfig, LoggingConfig, RunConfig, ScalingConfig
     from ray.train.torch import TorchTrainer
 
-    from .loop import train_loop_per_worker
-    from .runner import SCORE_METRIC
+    from .failures import StopOnPermanentError
+    from .worker import train_loop_per_worker
 
     name = spec.name or default_run_name(cfg)
     storage = str(Path(spec.storage).expanduser().resolve()) if "://" not in spec.storage else spec.storage
+    # the tracking URI travels in the spec only: the workers use exactly the driver's store
     loop_config = {"cfg": cfg.model_dump(mode="json"),
-                   "run": {**spec.model_dump(), "name": name, "storage": storage}}
+                   "run": spec.model_copy(update={"name": name, "storage": storage}).model_dump()}
     return TorchTrainer(
         train_loop_per_worker,
         train_loop_config=loop_config,
@@ -189,8 +134,9 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None,
             checkpoint_config=CheckpointConfig(num_to_keep=cfg.train.keep_checkpoints,
                                                checkpoint_score_attribute=SCORE_METRIC,
                                                checkpoint_score_order="max"),
-            callbacks=list(callbacks or []),
-            worker_runtime_env=worker_env(spec) if runtime_env is None else runtime_env),
+            callbacks=[StopOnPermanentError(), *(callbacks or [])],
+            logging_config=LoggingConfig(log_level="INFO" if spec.verbose else "WARNING"),
+            worker_runtime_env=worker_env() if runtime_env is None else runtime_env),
     )
 
 
@@ -198,25 +144,29 @@ def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
     """Train ``cfg`` as ``spec`` says and return a summary (also printed by the CLI)."""
     spec = spec.model_copy(update={"tracking_uri": resolve_tracking_uri(spec.tracking_uri),
                                    "name": spec.name or default_run_name(cfg)})
+    from .preflight import check_data
+
+    check_data(cfg)  # on the driver, not in every worker after Ray started
     check_tracking(spec.tracking_uri)  # fail now, not after an hour of training
+    from .failures import fit  # Ray and the model: imported once the checks passed
     init_ray(spec.address, mock_gpus=math.ceil(spec.workers * spec.gpus_per_worker) if spec.mock_gpu else 0)
-    spec = spec.model_copy(update={"tags": {**driver_tags(), **spec.tags}})
+    # the driver's Ray tags: the workers cannot see the job submission id
+    spec = spec.model_copy(update={"tags": {**ray_tags(), **spec.tags}})
     start = time.perf_counter()
-    result = build_trainer(cfg, spec).fit()
+    result = fit(build_trainer(cfg, spec))
     wall = time.perf_counter() - start
     metrics = dict(result.metrics or {})
-    from .runner import SCORE_METRIC
-
     scored = [(c, m) for c, m in (getattr(result, "best_checkpoints", None) or [])
               if isinstance(m.get(SCORE_METRIC), (int, float)) and m[SCORE_METRIC] == m[SCORE_METRIC]]
     best = max(scored, key=lambda cm: cm[1][SCORE_METRIC]) if scored else None
-    try:
-        run = latest_run_by_name(spec.tracking_uri, spec.experiment, spec.name)
-    except Exception as err:  # noqa: BLE001 - the store went away during training (degraded
-        # tracking, see occprophet.tracking): the trained checkpoints still get their summary
-        print(f"warning: MLflow run {spec.name!r} not looked up in {spec.tracking_uri}: "
-              f"{type(err).__name__}: {_first_line(err)}", file=sys.stderr, flush=True)
-        run = None
+    run_id = metrics.get(RUN_ID_KEY)  # rank 0 reports the run it tracks
+    if run_id:
+        try:  # the store is still there (tracking may have degraded during training)
+            from mlflow import MlflowClient
+            MlflowClient(spec.tracking_uri).get_run(run_id)
+        except Exception as err:  # noqa: BLE001 - the trained checkpoints still get their summary
+            print(f"warning: MLflow run {spec.name!r} not looked up in {spec.tracking_uri}: "
+                  f"{type(err).__name__}: {first_line(err)}", file=sys.stderr, flush=True)
     return {
         "name": spec.name,
         "storage": str(Path(result.path)) if result.path else None,
@@ -226,7 +176,7 @@ def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
         "latest_checkpoint": result.checkpoint.path if result.checkpoint else None,
         "best_checkpoint": best[0].path if best else None,
         "tracking_uri": spec.tracking_uri,
-        "mlflow_run_id": run.info.run_id if run is not None else None,
+        "mlflow_run_id": run_id,
         "error": repr(result.error) if result.error else None,
     }
 
