@@ -50,6 +50,8 @@ def cmd_profile(args: argparse.Namespace) -> int:
     from .profiling import measure, profile
 
     cfg = load_config(args.preset, args.overrides)
+    if args.measure and args.part:
+        return _cmd_benchmark(args, cfg)
     report = profile(cfg)
     if args.measure:
         import torch
@@ -62,6 +64,33 @@ def cmd_profile(args: argparse.Namespace) -> int:
         print(json.dumps(report, indent=None if args.compact else 2))
     else:
         print(format_profile(report))
+    return 0
+
+
+def _cmd_benchmark(args: argparse.Namespace, cfg) -> int:
+    """``profile --measure --part ...``: subprocess-per-measurement timings, two variants."""
+    from .benchmark import format_table, run_benchmark
+
+    if args.compare_ref and args.compare_set:
+        raise SystemExit("--compare-ref and --compare-set are exclusive")
+    for override in args.compare_set:          # fail here, not in the tenth subprocess
+        load_config(args.preset, args.overrides + [override])
+    device = args.device or "cpu"
+    phases = ["forward"] if args.forward_only else ["forward", "train"]
+    threads = args.threads or __import__("torch").get_num_threads()
+    _log(f"benchmark {cfg.preset} part={args.part} device={device} threads={threads} "
+         f"repeat={args.repeat} warmup={args.warmup} (one fresh process per measurement)")
+    variants = run_benchmark(args.preset, args.part, args.overrides, device=device,
+                             repeat=args.repeat, warmup=args.warmup, threads=threads,
+                             phases=phases, compare_ref=args.compare_ref,
+                             compare_set=args.compare_set, profile_rows=args.profile_ops,
+                             log=_log)
+    if not args.profile_ops:
+        print(f"{cfg.preset} {args.part} on {device}, {threads} threads, "
+              f"{args.repeat} fresh process(es) per phase and variant:")
+        print(format_table(variants, phases))
+        if args.json:
+            print(json.dumps({v.name: v.results for v in variants}))
     return 0
 
 
@@ -464,6 +493,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--warmup", type=int, default=1, help="untimed iterations for --measure")
     p.add_argument("--threads", type=int, default=0, help="torch CPU threads for --measure")
     p.add_argument("--forward-only", action="store_true", help="skip the train-step measurement")
+    p.add_argument("--part", choices=("voxel-branch", "model"), default=None,
+                   help="with --measure: benchmark this part, one fresh process per measurement "
+                        "(peak RSS honest on CPU), min / median over --repeat")
+    p.add_argument("--repeat", type=int, default=3, help="with --part: measurements per phase")
+    p.add_argument("--compare-ref", metavar="GITREF", default=None,
+                   help="with --part: also measure the code at GITREF (temp git worktree), "
+                        "interleaved")
+    p.add_argument("--compare-set", metavar="KEY=VALUE", action="append", default=[],
+                   help="with --part: also measure with these extra overrides, interleaved")
+    p.add_argument("--profile-ops", type=int, default=0, metavar="ROWS",
+                   help="with --part: instead of timing, print torch.profiler's top ROWS ops")
     p.set_defaults(fn=cmd_profile)
 
     p = sub.add_parser("train", help="train on Ray Train (DDP), tracked in MLflow")

@@ -38,6 +38,68 @@ def padded_size(size: int, divisor: int) -> int:
     return max(make_divisible(size, divisor), -(-size // divisor) * divisor)
 
 
+def _border_classes(size: int, device: torch.device) -> torch.Tensor:
+    """Per position of an axis: 0 first, 1 interior, 2 last (which 3-tap neighbours exist)."""
+    classes = torch.ones(size, dtype=torch.long, device=device)
+    classes[0], classes[-1] = 0, 2
+    return classes
+
+
+#: valid taps (of a 3-tap, padding-1 kernel) per border class: first, interior, last
+_VALID_TAPS = ((1, 2), (0, 1, 2), (0, 1))
+
+
+def upsample_conv_factored(conv: nn.Conv3d, plane: torch.Tensor,
+                           line: torch.Tensor) -> torch.Tensor:
+    """``conv(trilinear_x2(V))`` for V[n, :, x, y, z] = plane[n, :, x, y] + line[n, :, z].
+
+    plane (N, E, X, Y), line (N, E, Z) -> (N, Cout, 2X, 2Y, 2Z), NCDHW contiguous.
+
+    Why it is exact: trilinear interpolation is separable with weights summing to 1 per axis,
+    so it maps plane + line to bilinear(plane) + linear(line).  A 3x3x3 conv (stride 1, zero
+    padding 1) of P[x, y] + L[z] is a 3x3 2-D conv of P whose kernel is W summed over the taps
+    dz that land inside the volume -- that depends on z only through "first / interior / last"
+    -- plus a 3-tap 1-D conv of L whose kernel is W summed over the in-volume (dx, dy) taps, 3x3
+    border classes of (x, y).  So 3 2-D convs and 9 1-D convs replace the 3-D conv: Z' times
+    fewer MACs (16 at the paper's top level) and no upsampled E-channel volume in memory.  Only
+    float rounding differs from ``conv(upsample(plane + line))`` (tests/test_speed_equivalence.py).
+    """
+    w = conv.weight                                                    # (Co, E, 3, 3, 3)
+    co = w.shape[0]
+    plane = F.interpolate(plane, scale_factor=2, mode="bilinear", align_corners=False)
+    line = F.interpolate(line, scale_factor=2, mode="linear", align_corners=False)
+    n, _, x, y = plane.shape
+    z = line.shape[-1]
+
+    # 2-D part: one conv with the 3 z-border kernels stacked on the output channels
+    plane_kernels = torch.cat([w[..., list(taps)].sum(dim=-1) for taps in _VALID_TAPS])
+    plane_out = F.conv2d(plane, plane_kernels, padding=1)              # (N, 3*Co, X', Y')
+    plane_out = plane_out.view(n, 3, co, x, y).permute(0, 2, 3, 4, 1)  # (N, Co, X', Y', 3)
+    out = plane_out.index_select(-1, _border_classes(z, w.device))     # (N, Co, X', Y', Z')
+
+    # 1-D part: one conv with the 3x3 (x, y)-border kernels stacked, added per border slab
+    line_kernels = torch.cat([w[:, :, list(tx)][:, :, :, list(ty)].sum(dim=(2, 3))
+                              for tx in _VALID_TAPS for ty in _VALID_TAPS])  # (9*Co, E, 3)
+    line_out = F.conv1d(line, line_kernels, padding=1).view(n, 3, 3, co, z)  # (N, 3, 3, Co, Z')
+    x_rows = (slice(0, 1), slice(1, x - 1), slice(x - 1, x))
+    y_cols = (slice(0, 1), slice(1, y - 1), slice(y - 1, y))
+    for i, rows in enumerate(x_rows):
+        for j, cols in enumerate(y_cols):
+            out[:, :, rows, cols] += line_out[:, i, j, :, None, None, :]
+    return out
+
+
+def _factorizable(up: nn.Sequential) -> bool:
+    """``up`` is trilinear x2 (half-pixel) -> the plain 3x3x3 / stride 1 / padding 1 conv that
+    :func:`upsample_conv_factored` rewrites (every upsampled axis then has >= 2 positions)."""
+    upsample, (conv, *_) = up
+    return (upsample.mode == "trilinear" and float(upsample.scale_factor) == 2.0
+            and not upsample.align_corners and isinstance(conv, nn.Conv3d)
+            and conv.bias is None and conv.groups == 1 and conv.kernel_size == (3, 3, 3)
+            and conv.stride == (1, 1, 1) and conv.padding == (1, 1, 1)
+            and conv.dilation == (1, 1, 1) and conv.padding_mode == "zeros")
+
+
 def _upsample_conv(up: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
     """``up(x)`` (trilinear x2 -> ConvNormAct) in the memory formats that are fast on CPU.
 
@@ -67,12 +129,25 @@ class E4A(nn.Module):
     3x3x3 conv (E_i -> E_i/2), ``x = x + skip``.  The input is zero-padded at the high end so
     every axis is divisible by 2^L and cropped back at the end; padded voxels are not masked in
     the convolutions / means (as in the official code).
+
+    ``exact_rewrites`` (default on) skips work whose result is known without doing it: the
+    input projection is not run over the all-zero padding beyond its receptive field (it is 0
+    there: bias-free conv), and each decoder level upsamples and convolves TAF's two factors
+    (plane + line) instead of their broadcast volume (:func:`upsample_conv_factored`).  The
+    function is the same, only float rounding differs.  Off, and always on the ``meta`` device
+    (where ``profiling`` counts FLOPs), the literal formulation runs, so the counted MACs stay
+    the architecture's (the figure the paper reports), not the smaller executed ones.
     """
+
+    #: class default, so modules unpickled from older checkpoints get the fast path too
+    exact_rewrites: bool = True
 
     def __init__(self, in_channels: int, embed_dims: int = 32, timesteps: int = 3,
                  downsample_layers: int = 3, in_proj_kernel_size: int = 3, window_size: int = 7,
-                 channels_per_head: int = 32, height_kernel_size: int = 3) -> None:
+                 channels_per_head: int = 32, height_kernel_size: int = 3,
+                 exact_rewrites: bool = True) -> None:
         super().__init__()
+        self.exact_rewrites = exact_rewrites
         if downsample_layers < 1:
             raise ValueError(f"downsample_layers must be >= 1, got {downsample_layers}")
         self.timesteps = timesteps
@@ -98,10 +173,10 @@ class E4A(nn.Module):
 
     def forward(self, feats: torch.Tensor) -> torch.Tensor:
         x, b, t = fold_time(feats)                                   # (BT, Cin, X, Y, Z)
+        rewrite = self.exact_rewrites and x.device.type != "meta"
         size = x.shape[-3:]
         pad = [padded_size(s, self.divisor) - s for s in size]
-        x = F.pad(x, (0, pad[2], 0, pad[1], 0, pad[0]))              # (BT, Cin, Xp, Yp, Zp)
-        x = self.in_proj(x)                                          # (BT, C, Xp, Yp, Zp)
+        x = self._padded_in_proj(x, pad, rewrite)                             # (BT, C, Xp, Yp, Zp)
 
         skips = []
         for down in self.encoder:
@@ -109,11 +184,45 @@ class E4A(nn.Module):
             x = down(x)                                              # (BT, 2C', X'/2, ...)
 
         for fusion, up, skip in zip(self.fusions, self.decoder, reversed(skips)):
-            x = fusion(x.view(b, t, *x.shape[1:]))                   # (B, T, E_i, ...)
-            x = _upsample_conv(up, x.flatten(0, 1)) + skip           # (BT, E_i/2, 2x ...)
+            u = x.view(b, t, *x.shape[1:])                           # (B, T, E_i, X', Y', Z')
+            if rewrite and not fusion.residual and _factorizable(up):
+                plane, line = fusion.views(u)                        # (B, T, X', Y', E), (B, T, Z', E)
+                conv, *norm_act = up[1]
+                x = upsample_conv_factored(conv, plane.flatten(0, 1).permute(0, 3, 1, 2),
+                                           line.flatten(0, 1).transpose(1, 2))
+                for layer in norm_act:                               # (BT, E_i/2, 2X', 2Y', 2Z')
+                    x = layer(x)
+                x = x + skip
+            else:
+                x = _upsample_conv(up, fusion(u).flatten(0, 1)) + skip  # (BT, E_i/2, 2x ...)
 
         x = x[..., :size[0], :size[1], :size[2]]                     # unpad
         return x.reshape(b, t, *x.shape[1:])                         # (B, T, C, X, Y, Z)
+
+    def _padded_in_proj(self, x: torch.Tensor, pad: list[int], rewrite: bool) -> torch.Tensor:
+        """``in_proj(zero_pad_high_end(x, pad))``; (BT, Cin, X, Y, Z) -> (BT, C, Xp, Yp, Zp).
+
+        With ``rewrite`` the conv runs only on the voxels whose receptive field reaches
+        real input (up to ``kernel // 2`` past each high end); beyond that a bias-free conv of
+        zeros is exactly 0, so those voxels are zero-filled before the norm (which, in training,
+        still sees the whole padded volume, as before).  At the paper grid (Z 10 -> 16) this is
+        5/16 of the Observer's largest conv.
+        """
+        block = self.in_proj
+        conv = block[0] if isinstance(block, ConvNormAct) else None
+        if (not rewrite or conv is None or conv.bias is not None
+                or conv.stride != (1,) * 3 or conv.dilation != (1,) * 3
+                or conv.padding_mode != "zeros" or conv.padding != (conv.kernel_size[0] // 2,) * 3
+                or not any(pad)):
+            return block(F.pad(x, (0, pad[2], 0, pad[1], 0, pad[0])))
+        reach = conv.padding[0]
+        inner = [min(p, reach) for p in pad]                         # zeros the conv must see
+        x = conv(F.pad(x, (0, inner[2], 0, inner[1], 0, inner[0])))
+        rest = [p - i for p, i in zip(pad, inner)]
+        x = F.pad(x, (0, rest[2], 0, rest[1], 0, rest[0]))           # exact zeros beyond reach
+        for layer in list(block)[1:]:                                # norm, act
+            x = layer(x)
+        return x
 
 
 def make_e4a_factory(embed_dims: int = 32, downsample_layers: int = 3,

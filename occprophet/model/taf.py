@@ -38,7 +38,14 @@ class TriplingAttentionFusion(nn.Module):
         self.ta_bev = TemporalAttention(embed_dims, num_heads, timesteps)
         self.ta_height = TemporalAttention(embed_dims, num_heads, timesteps)
 
-    def forward(self, u: torch.Tensor) -> torch.Tensor:
+    def views(self, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The two factors of the (residual-free) output: ``out = plane[x, y] + line[z]``.
+
+        Returns ``plane`` = BEV + scene (B, T, X, Y, E) and ``line`` = height (B, T, Z, E), both
+        contiguous.  The E4A decoder consumes these instead of the broadcast volume: upsampling
+        and the 3x3x3 conv of a sum of a plane and a line factor into 2-D and 1-D ops
+        (``e4a.upsample_conv_factored``), which is where most of the branch's time went.
+        """
         b, t, e, x, y, z = u.shape
         frames = u.reshape(b * t, e, x, y, z)                                # (BT, E, X, Y, Z)
 
@@ -57,14 +64,17 @@ class TriplingAttentionFusion(nn.Module):
         height = height.view(b, t, e, z).permute(0, 3, 1, 2)                 # (B, Z, T, E)
         height = self.ta_height(height)                                      # (B, Z, T, E)
 
-        # broadcast sum: (BEV[x, y] + scene) + height[z], written straight into (B, T, X, Y, Z, E)
-        # memory order, so each frame of the result is a channels_last_3d (E, X, Y, Z) volume: the
-        # decoder's trilinear upsample has a fast path for exactly that layout, and folding T into
-        # the batch stays a view.  Same two additions in the same order as the plain broadcast.
-        bev_scene = bev.permute(0, 3, 1, 2, 4).contiguous() + scene[:, :, None, None, :]
-        out = (bev_scene[:, :, :, :, None, :]                                # (B, T, X, Y, 1, E)
-               + height.permute(0, 2, 1, 3)[:, :, None, None, :, :])        # (B, T, 1, 1, Z, E)
-        out = out.contiguous().permute(0, 1, 5, 2, 3, 4)  # no-op copy-wise  # (B, T, E, X, Y, Z)
+        plane = bev.permute(0, 3, 1, 2, 4).contiguous() + scene[:, :, None, None, :]
+        return plane, height.permute(0, 2, 1, 3).contiguous()   # (B, T, X, Y, E), (B, T, Z, E)
+
+    def forward(self, u: torch.Tensor) -> torch.Tensor:
+        plane, line = self.views(u)                              # (B, T, X, Y, E), (B, T, Z, E)
+        # broadcast sum (BEV[x, y] + scene) + height[z], written straight into (B, T, X, Y, Z, E)
+        # memory order, so each frame of the result is a channels_last_3d (E, X, Y, Z) volume and
+        # folding T into the batch stays a view.  Same two additions in the same order as the
+        # plain broadcast.
+        out = plane[:, :, :, :, None, :] + line[:, :, None, None, :, :]     # (B, T, X, Y, Z, E)
+        out = out.permute(0, 1, 5, 2, 3, 4)              # no copy          # (B, T, E, X, Y, Z)
         if self.residual:
             out = out + u
         return out                                                           # (B, T, E, X, Y, Z)
