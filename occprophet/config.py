@@ -24,6 +24,9 @@ Architecture = Literal["occprophet", "ocfnet"]
 WarpMode = Literal["bilinear", "nearest", "off"]
 Task = Literal["inflated-gmo", "fine-gmo", "inflated-gmo+fine-gso", "fine-gmo+fine-gso"]
 Precision = Literal["fp32", "bf16", "fp16"]
+#: model stages ``train.activation_checkpointing`` can recompute in the backward pass
+CheckpointStage = Literal["image_encoder", "observer", "forecaster", "refiner"]
+CHECKPOINT_STAGES: tuple[str, ...] = get_args(CheckpointStage)
 
 #: classes (free included) each Cam4DOcc task predicts
 TASK_CLASSES: dict[str, int] = {
@@ -201,6 +204,10 @@ class TrainConfig(_Strict):
     max_steps: int | None = Field(None, ge=1)
     grad_clip: float = Field(35.0, gt=0)
     precision: Precision = "fp32"
+    # activation checkpointing (torch.utils.checkpoint, non-reentrant): these stages keep only
+    # their inputs and are recomputed in the backward pass -- less peak memory for ~1 extra
+    # forward of them.  true = every stage, false / [] = off (default)
+    activation_checkpointing: bool | list[CheckpointStage] = False
     seed: int = 2
     # loop behaviour
     log_every: int = Field(10, ge=1)  # steps between progress lines / metric reports
@@ -208,6 +215,15 @@ class TrainConfig(_Strict):
     val_limit: int | None = Field(None, ge=1)  # validate on the first N val sequences only
     keep_checkpoints: int = Field(2, ge=1)  # best-by-~IoU_f checkpoints kept (the latest always is)
     figures: bool = True  # forecast pictures at each validation
+
+
+    @property
+    def checkpoint_stages(self) -> frozenset[str]:
+        """``activation_checkpointing`` as a set of stage names."""
+        stages = self.activation_checkpointing
+        if stages is True:
+            return frozenset(CHECKPOINT_STAGES)
+        return frozenset(stages or ())
 
 
 class Config(_Strict):

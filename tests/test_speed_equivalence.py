@@ -202,3 +202,97 @@ def test_model_matches_reference_formulas(preset):
 
     for name, err in _errors(run(False), run(True)).items():
         assert err < 1e-10, f"{preset} voxel part (float64, train) {name}: relative diff {err:.3g}"
+
+
+# --------------------------------------------------------------------------- issue 12 rewrites
+
+def test_branch_matches_stored_64ce502_reference():
+    """A small ForecastBranch against outputs/gradients saved from the implementation at 64ce502
+    (tests/make_branch_reference.py): float64 training mode (BatchNorm batch statistics) to
+    1e-10, fp32 eval outputs to 1e-5 relative."""
+    from pathlib import Path
+
+    import make_branch_reference as ref
+
+    data = torch.load(Path(__file__).parent / "data" / "branch_reference_64ce502.pt")
+    assert data["spec"] == ref.SPEC
+    assert torch.equal(ref.fingerprint(ref.build_branch()), data["fingerprint"]), \
+        "the branch no longer builds the same weights from the seed: regenerate the reference"
+    for key, dtype, train, tol in [("train64", torch.float64, True, 1e-10),
+                                   ("eval32", torch.float32, False, 1e-5)]:
+        got = ref.run(ref.build_branch(), dtype, train)
+        assert got.keys() == data[key].keys()
+        for name, want in data[key].items():
+            err = ((got[name].double() - want.double()).abs().max()
+                   / want.double().abs().max()).item()
+            assert err < tol, f"{key} {name}: relative diff {err:.3g}"
+
+
+@pytest.mark.parametrize("plane_shape,z", [((5, 4, 3), 1), ((2, 4, 1), 3), ((3, 2, 2), 2)])
+def test_factored_upsample_conv_is_the_dense_one(plane_shape, z):
+    """conv(trilinear_x2(plane[x, y] + line[z])) from 2-D / 1-D convs, incl. axes of size 1."""
+    from occprophet.model.e4a import upsample_conv_factored
+
+    torch.manual_seed(0)
+    e, x, y = plane_shape
+    conv = torch.nn.Conv3d(e, 4, 3, padding=1, bias=False).double()
+    plane = torch.randn(2, e, x, y, dtype=torch.float64, requires_grad=True)
+    line = torch.randn(2, e, z, dtype=torch.float64, requires_grad=True)
+    volume = plane[..., None] + line[:, :, None, None, :]
+    dense = conv(F.interpolate(volume, scale_factor=2, mode="trilinear", align_corners=False))
+    fast = upsample_conv_factored(conv, plane, line)
+    assert fast.shape == dense.shape and fast.is_contiguous()
+    torch.testing.assert_close(fast, dense, rtol=1e-12, atol=1e-12)
+    g = torch.randn_like(dense)
+    want = torch.autograd.grad(dense, (plane, line, conv.weight), g)
+    got = torch.autograd.grad(fast, (plane, line, conv.weight), g)
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_rewrites_are_off_on_meta_so_counted_macs_stay_nominal():
+    """profiling counts on meta: the literal formulation runs there (same MACs either way)."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    def macs(rewrites: bool) -> int:
+        with torch.device("meta"):
+            e4a = E4A(6, 8, timesteps=3, window_size=4, channels_per_head=4,
+                      exact_rewrites=rewrites)
+            counter = FlopCounterMode(display=False)
+            with counter:
+                e4a(torch.empty(1, 3, 6, 16, 16, 5))
+        return counter.get_total_flops()
+
+    assert macs(True) == macs(False) > 0
+
+
+def test_activation_checkpointing_changes_nothing_but_memory():
+    """Checkpointed stages: same outputs, gradients and BatchNorm running statistics (the
+    backward's recompute must not update them a second time)."""
+    import make_branch_reference as ref
+
+    results = []
+    for stages in (frozenset(), frozenset({"observer", "forecaster", "refiner"})):
+        branch = ref.build_branch()
+        branch.checkpoint_stages = stages
+        branch.train()
+        motion, grad = ref.inputs(dtype=torch.float32)
+        motion.requires_grad_()
+        out = branch(motion)
+        out.backward(grad)
+        results.append([out.detach(), motion.grad,
+                        *[p.grad for p in branch.parameters()], *branch.buffers()])
+    for a, b in zip(*results):
+        assert torch.equal(a, b)
+
+
+def test_activation_checkpointing_config_reaches_the_stages():
+    cfg = load_config("cpu-smoke", ["train.activation_checkpointing=[observer,refiner]"])
+    with torch.device("meta"):
+        model = build_model(cfg)
+    assert model.voxel_net.occupancy_branch.checkpoint_stages == {"observer", "refiner"}
+    assert model.voxel_net.flow_branch.checkpoint_stages == {"observer", "refiner"}
+    everything = load_config("cpu-smoke", ["train.activation_checkpointing=true"])
+    assert everything.train.checkpoint_stages == {"image_encoder", "observer", "forecaster",
+                                                  "refiner"}
+    assert load_config("cpu-smoke").train.checkpoint_stages == frozenset()

@@ -16,7 +16,7 @@ from torch import nn
 
 from .e4a import make_e4a_factory
 from .forecaster import Forecaster
-from .layers import ConvNormAct, fold_time
+from .layers import ConvNormAct, fold_time, run_checkpointed
 
 #: representation_factory(in_channels, timesteps) -> module (B, T, Cin, ...) -> (B, T, C, ...)
 RepresentationFactory = Callable[[int, int], nn.Module]
@@ -30,12 +30,16 @@ class ForecastBranch(nn.Module):
     V = repr(C, T+T')(cat_t[O_obs, F_future])[:, T:] (observed slots are discarded; with causal
     temporal attention they never see the forecast slots anyway); off: V = F_future.
     ``representation_factory=None`` means E4A with its paper defaults at width ``channels``.
+    ``checkpoint_stages`` (any of "observer", "forecaster", "refiner") are recomputed in the
+    backward pass instead of keeping their activations (``train.activation_checkpointing``).
     """
 
     def __init__(self, in_channels: int, channels: int, in_frames: int, out_frames: int,
                  observer: bool = True, forecaster: str = "conditional", refiner: bool = True,
-                 representation_factory: RepresentationFactory | None = None) -> None:
+                 representation_factory: RepresentationFactory | None = None,
+                 checkpoint_stages: frozenset[str] = frozenset()) -> None:
         super().__init__()
+        self.checkpoint_stages = frozenset(checkpoint_stages)
         factory = representation_factory or make_e4a_factory(channels)
         self.in_frames, self.out_frames = in_frames, out_frames
         self.observer = (factory(in_channels, in_frames) if observer
@@ -46,12 +50,15 @@ class ForecastBranch(nn.Module):
 
     def forward(self, motion: torch.Tensor) -> torch.Tensor:
         if self.observer_enabled:
-            obs = self.observer(motion)                                  # (B, T, C, X, Y, Z)
+            obs = self._stage("observer", self.observer, motion)         # (B, T, C, X, Y, Z)
         else:
             frames, b, t = fold_time(motion)                             # (BT, Cin, X, Y, Z)
             obs = self.observer(frames).view(b, t, -1, *frames.shape[2:])
-        future = self.forecaster(obs)                                    # (B, T', C, X, Y, Z)
+        future = self._stage("forecaster", self.forecaster, obs)         # (B, T', C, X, Y, Z)
         if self.refiner is None:
             return future
         slots = torch.cat([obs, future], dim=1)                          # (B, T+T', C, ...)
-        return self.refiner(slots)[:, self.in_frames:]                   # (B, T', C, X, Y, Z)
+        return self._stage("refiner", self.refiner, slots)[:, self.in_frames:]  # (B, T', C, ...)
+
+    def _stage(self, name: str, module: nn.Module, x: torch.Tensor) -> torch.Tensor:
+        return run_checkpointed(module, x, enabled=name in self.checkpoint_stages)

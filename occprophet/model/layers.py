@@ -102,3 +102,48 @@ class DeformableConv2d(DeformConv2d):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         offset = self.offset(x)                                   # (B, 2*k*k*dg, H, W)
         return super().forward(x.float(), offset.float())         # (B, Cout, H, W), fp32
+
+
+def run_checkpointed(module: nn.Module, *inputs: torch.Tensor, enabled: bool = True) -> torch.Tensor:
+    """``module(*inputs)``, recomputed in the backward pass instead of keeping its activations.
+
+    Non-reentrant ``torch.utils.checkpoint`` (works under DDP and autocast, and with inputs that
+    do not require grad).  Off outside autograd (eval / no_grad, the meta device): a plain call.
+    The recomputation would update every training-mode BatchNorm's running statistics a second
+    time with the same batch (an effective momentum of ~2x); :class:`_FirstCallUpdatesStats`
+    restores them after the recompute, so with checkpointing on the running statistics, like
+    the outputs and gradients, equal those of the plain call.
+    """
+    if not (enabled and torch.is_grad_enabled() and module.training
+            and inputs[0].device.type != "meta"):
+        return module(*inputs)
+    from torch.utils.checkpoint import checkpoint
+
+    return checkpoint(_FirstCallUpdatesStats(module), *inputs, use_reentrant=False)
+
+
+class _FirstCallUpdatesStats:
+    """Calls ``module``; from the second call on (the backward's recompute) every BatchNorm's
+    running buffers are put back as they were, so the batch updates them only once."""
+
+    def __init__(self, module: nn.Module) -> None:
+        self.module, self.calls = module, 0
+
+    def __call__(self, *inputs: torch.Tensor) -> torch.Tensor:
+        self.calls += 1
+        if self.calls == 1:
+            return self.module(*inputs)
+        norms = [m for m in self.module.modules()
+                 if isinstance(m, nn.modules.batchnorm._BatchNorm) and m.training
+                 and m.track_running_stats]
+        saved = [[b.clone() for b in (m.running_mean, m.running_var, m.num_batches_tracked)
+                  if b is not None] for m in norms]
+        try:
+            return self.module(*inputs)
+        finally:   # also when the recompute stops early (non-reentrant checkpoint does)
+            with torch.no_grad():
+                for m, buffers in zip(norms, saved):
+                    live = [b for b in (m.running_mean, m.running_var, m.num_batches_tracked)
+                            if b is not None]
+                    for b, s in zip(live, buffers):
+                        b.copy_(s)

@@ -26,7 +26,7 @@ from ..geometry import past_to_present, pose_channels, warp_to_present
 from .branch import ForecastBranch
 from .heads import FlowHead, OccupancyHead
 from .image_encoder import ImageEncoder
-from .layers import batch_norm_to_group_norm
+from .layers import batch_norm_to_group_norm, run_checkpointed
 from .lift import LiftSplat
 from .losses import DepthBins, LossWeights, total_loss
 from .ocfnet import OCFNetForecaster
@@ -39,14 +39,16 @@ _AUTOCAST_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 class DualBranchPredictor(nn.Module):
     """OccProphet's voxel part: F_motion -> {occupancy logits, flow} on the feature grid."""
 
-    def __init__(self, m: ModelConfig, in_channels: int, feature_shape: tuple[int, int, int]) -> None:
+    def __init__(self, m: ModelConfig, in_channels: int, feature_shape: tuple[int, int, int],
+                 checkpoint_stages: frozenset[str] = frozenset()) -> None:
         super().__init__()
         factory = representation_factory(m, feature_shape)
 
         def branch() -> ForecastBranch:
             return ForecastBranch(in_channels, m.voxel_channels, m.past_frames, m.output_frames,
                                   observer=m.observer, forecaster=m.forecaster, refiner=m.refiner,
-                                  representation_factory=factory)
+                                  representation_factory=factory,
+                                  checkpoint_stages=checkpoint_stages)
 
         self.occupancy_branch, self.flow_branch = branch(), branch()
         self.occupancy_head = OccupancyHead(m.voxel_channels, m.num_classes)
@@ -87,8 +89,11 @@ class OccupancyForecaster(nn.Module):
             m.depth_start, m.depth_stop, m.depth_step, cfg.cameras.image_size, m.image_stride,
             g.lower, self.voxel_size, g.feature_shape)
         motion_channels = m.lift_channels + POSE_CHANNELS
+        #: ``train.activation_checkpointing``: stages recomputed in the backward pass
+        self.checkpoint_stages = cfg.train.checkpoint_stages
         if m.architecture == "occprophet":
-            self.voxel_net = DualBranchPredictor(m, motion_channels, g.feature_shape)
+            self.voxel_net = DualBranchPredictor(m, motion_channels, g.feature_shape,
+                                                 self.checkpoint_stages)
         else:
             self.voxel_net = OCFNetForecaster(
                 motion_channels, m.past_frames, m.output_frames, m.num_classes,
@@ -102,7 +107,8 @@ class OccupancyForecaster(nn.Module):
         geometry = [batch[k][:, :t] for k in ("intrinsics", "cam_to_ego", "img_aug")]
 
         with self._image_autocast(images):
-            feats = self.image_encoder(images.flatten(0, 2))            # (BTN, Cf, h, w)
+            feats = run_checkpointed(self.image_encoder, images.flatten(0, 2),  # (BTN, Cf, h, w)
+                                     enabled="image_encoder" in self.checkpoint_stages)
             feats = feats.unflatten(0, (b, t, n))                       # (B, T, N, Cf, h, w)
             lifted = self.lift(feats, *geometry, return_depth=self.loss_weights.depth > 0)
         voxels, depth = lifted if isinstance(lifted, tuple) else (lifted, None)
