@@ -76,7 +76,8 @@ def _cmd_benchmark(args: argparse.Namespace, cfg) -> int:
     for override in args.compare_set:          # fail here, not in the tenth subprocess
         load_config(args.preset, args.overrides + [override])
     device = args.device or "cpu"
-    phases = ["forward"] if args.forward_only else ["forward", "train"]
+    phases = (["forward"] if args.forward_only else ["train"] if args.train_only
+              else ["forward", "train"])
     threads = args.threads or __import__("torch").get_num_threads()
     _log(f"benchmark {cfg.preset} part={args.part} device={device} threads={threads} "
          f"repeat={args.repeat} warmup={args.warmup} (one fresh process per measurement)")
@@ -497,6 +498,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --measure: benchmark this part, one fresh process per measurement "
                         "(peak RSS honest on CPU), min / median over --repeat")
     p.add_argument("--repeat", type=int, default=3, help="with --part: measurements per phase")
+    p.add_argument("--train-only", action="store_true", help="with --part: skip the forward")
     p.add_argument("--compare-ref", metavar="GITREF", default=None,
                    help="with --part: also measure the code at GITREF (temp git worktree), "
                         "interleaved")

@@ -176,7 +176,7 @@ class E4A(nn.Module):
         rewrite = self.exact_rewrites and x.device.type != "meta"
         size = x.shape[-3:]
         pad = [padded_size(s, self.divisor) - s for s in size]
-        x = self._padded_in_proj(x, pad, rewrite)                             # (BT, C, Xp, Yp, Zp)
+        x = self._padded_in_proj(x, pad, rewrite)                    # (BT, C, Xp, Yp, Zp)
 
         skips = []
         for down in self.encoder:
@@ -186,7 +186,8 @@ class E4A(nn.Module):
         for fusion, up, skip in zip(self.fusions, self.decoder, reversed(skips)):
             u = x.view(b, t, *x.shape[1:])                           # (B, T, E_i, X', Y', Z')
             if rewrite and not fusion.residual and _factorizable(up):
-                plane, line = fusion.views(u)                        # (B, T, X', Y', E), (B, T, Z', E)
+                # TAF's output is plane[x, y] + line[z]: never broadcast it to the volume
+                plane, line = fusion.views(u)                 # (B, T, X', Y', E), (B, T, Z', E)
                 conv, *norm_act = up[1]
                 x = upsample_conv_factored(conv, plane.flatten(0, 1).permute(0, 3, 1, 2),
                                            line.flatten(0, 1).transpose(1, 2))
