@@ -45,10 +45,6 @@ def _border_classes(size: int, device: torch.device) -> torch.Tensor:
     return classes
 
 
-#: valid taps (of a 3-tap, padding-1 kernel) per border class: first, interior, last
-_VALID_TAPS = ((1, 2), (0, 1, 2), (0, 1))
-
-
 def upsample_conv_factored(conv: nn.Conv3d, plane: torch.Tensor,
                            line: torch.Tensor) -> torch.Tensor:
     """``conv(trilinear_x2(V))`` for V[n, :, x, y, z] = plane[n, :, x, y] + line[n, :, z].
@@ -71,21 +67,22 @@ def upsample_conv_factored(conv: nn.Conv3d, plane: torch.Tensor,
     n, _, x, y = plane.shape
     z = line.shape[-1]
 
+    # which of the 3 taps exist, per border class (first / interior / last): (taps, classes)
+    taps = torch.tensor([[0, 1, 1], [1, 1, 1], [1, 1, 0]], dtype=w.dtype, device=w.device).T
+
     # 2-D part: one conv with the 3 z-border kernels stacked on the output channels
-    plane_kernels = torch.cat([w[..., list(taps)].sum(dim=-1) for taps in _VALID_TAPS])
+    plane_kernels = torch.einsum("oixyz,zc->coixy", w, taps).reshape(3 * co, *w.shape[1:4])
     plane_out = F.conv2d(plane, plane_kernels, padding=1)              # (N, 3*Co, X', Y')
     plane_out = plane_out.view(n, 3, co, x, y).permute(0, 2, 3, 4, 1)  # (N, Co, X', Y', 3)
     out = plane_out.index_select(-1, _border_classes(z, w.device))     # (N, Co, X', Y', Z')
 
-    # 1-D part: one conv with the 3x3 (x, y)-border kernels stacked, added per border slab
-    line_kernels = torch.cat([w[:, :, list(tx)][:, :, :, list(ty)].sum(dim=(2, 3))
-                              for tx in _VALID_TAPS for ty in _VALID_TAPS])  # (9*Co, E, 3)
+    # 1-D part: one conv with the 3x3 (x, y)-border kernels stacked, added per x-border slab
+    line_kernels = torch.einsum("oixyz,xa,yb->aboiz", w, taps, taps).reshape(9 * co, w.shape[1], 3)
     line_out = F.conv1d(line, line_kernels, padding=1).view(n, 3, 3, co, z)  # (N, 3, 3, Co, Z')
-    x_rows = (slice(0, 1), slice(1, x - 1), slice(x - 1, x))
-    y_cols = (slice(0, 1), slice(1, y - 1), slice(y - 1, y))
-    for i, rows in enumerate(x_rows):
-        for j, cols in enumerate(y_cols):
-            out[:, :, rows, cols] += line_out[:, i, j, :, None, None, :]
+    line_out = line_out.index_select(2, _border_classes(y, w.device))  # (N, 3, Y', Co, Z')
+    rows = (slice(0, 1), slice(1, x - 1), slice(x - 1, x))            # x: first, interior, last
+    for i, rows_i in enumerate(rows):
+        out[:, :, rows_i] += line_out[:, i].permute(0, 2, 1, 3)[:, :, None]  # (N, Co, 1, Y', Z')
     return out
 
 
