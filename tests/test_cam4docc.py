@@ -561,7 +561,7 @@ def _ray_point(k, to_lidar, u, v, z, aug=np.eye(3)):
 
 
 def test_depth_targets_from_lidar(scratch, monkeypatch):
-    from occprophet.data import cam4docc
+    from occprophet.data.cam4docc import cameras as cam4docc  # the module that reads the sweeps
 
     cfg = _reader_cfg(scratch)
     h, w = cfg.cameras.image_size  # 32 x 64; exported images are network-sized, test aug = identity

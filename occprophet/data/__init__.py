@@ -15,6 +15,6 @@ def build_dataset(cfg: Config, split: str) -> Dataset:
     if cfg.data.dataset == "synthetic":
         from .synthetic import SyntheticDataset
         return SyntheticDataset(cfg, split=split)
-    from .cam4docc import Cam4DOccDataset
+    from .cam4docc.dataset import Cam4DOccDataset
     return Cam4DOccDataset(cfg, split=split)
 

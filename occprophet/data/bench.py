@@ -22,7 +22,7 @@ from ..config import Config
 
 def reader_bench(cfg: Config, n: int = 20, split: str = "train") -> dict:
     """Sequences/second of the Cam4DOcc reader at ``cfg.data.root``, cycling over its windows."""
-    from .cam4docc import Cam4DOccDataset
+    from .cam4docc.dataset import Cam4DOccDataset
 
     threads, cv_threads = torch.get_num_threads(), cv2.getNumThreads()
     torch.set_num_threads(1)

@@ -1,6 +1,6 @@
 """Write contract samples (e.g. the synthetic world) in the Cam4DOcc on-disk layout.
 
-The point is to exercise the real-data reader (``cam4docc.py``) end to end, and to hand the
+The point is to exercise the real-data reader (the ``cam4docc`` package) end to end, and to hand the
 synthetic world to tools that read Cam4DOcc.  Each sample (one S-frame window) becomes one scene of
 S key frames:
 
@@ -45,8 +45,8 @@ import numpy as np
 import torch
 
 from ..config import Config
-from .cam4docc import (WindowLabels, fine_to_present, label_key, layout_of, matrix_to_quaternion,
-                       write_compact, write_ragged)
+from .cam4docc.labels import WindowLabels, fine_to_present, write_compact, write_ragged
+from .cam4docc.layout import label_key, layout_of, matrix_to_quaternion
 from .transforms import denormalise
 
 #: contract class -> nuScenes-Occupancy raw class written for the fine-grained tasks

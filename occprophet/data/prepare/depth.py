@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cam4docc import LIDAR_COLUMNS, MIN_DEPTH, project_depth, read_lidar_points, sensor_to_lidar
+from ..cam4docc.depth import LIDAR_COLUMNS, MIN_DEPTH, project_depth, read_lidar_points
+from ..cam4docc.layout import sensor_to_lidar
 from ..npz import save_npz
 from .tables import PrepareDataError
 

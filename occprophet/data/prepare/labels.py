@@ -27,7 +27,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..cam4docc import WindowLabels, quaternion_to_matrix
+from ..cam4docc.labels import WindowLabels
+from ..cam4docc.layout import quaternion_to_matrix
 from .instances import Track
 
 #: nuScenes ``Box.corners``: x along the length, y along the width, z along the height

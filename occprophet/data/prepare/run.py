@@ -33,7 +33,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from ... import __version__
-from ..cam4docc import build_windows, layout_of
+from ..cam4docc.layout import layout_of
+from ..cam4docc.windows import build_windows
 from .labels import LabelGrid
 from .scene import SceneJob, prepare_scene
 from .splits import SPLITS, scene_splits

@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cam4docc import label_key, lidar_to_global, write_compact, write_ragged
+from ..cam4docc.labels import write_compact, write_ragged
+from ..cam4docc.layout import label_key, lidar_to_global
 from ..npz import verify_npz
 from .depth import write_depth
 from .instances import record_tracks

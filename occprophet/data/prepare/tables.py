@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cam4docc import rigid
+from ..cam4docc.layout import rigid
 
 REQUIRED = ("scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "sensor",
             "sample_annotation", "instance", "category")
