@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import shutil
 import signal
 import subprocess
 import sys
@@ -329,6 +330,38 @@ def test_reader_round_trip(prepared):
     assert np.allclose(motion[0], [[1, 0, 0, -2], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], atol=1e-5)
     assert np.allclose(motion[6], np.eye(4))
 
+
+
+def _depth_targets(root: Path, image_size: list[int]) -> list[np.ndarray]:
+    cfg = load_config("cpu-smoke", {**GRID, "data.dataset": "nuscenes", "data.root": str(root),
+                                    "cameras.image_size": image_size})
+    ds = Cam4DOccDataset(cfg, "train", limit=0, augment=False, depth=True)
+    return [ds[i]["depth"].numpy() for i in range(len(ds))]
+
+
+def test_reader_uses_prepared_depth_targets(prepared, tmp_path):
+    """The reader maps ``depth/<lidar_token>.npz`` through img_aug instead of projecting the sweep:
+    read once from a copy without the LiDAR sweeps (prepared files only) and once from a copy
+    without the depth files (LiDAR only).  At 32x32 the 16x32 images keep their scale (img_aug
+    shifts by whole pixels), so the two paths give identical targets; the 32x64 default enlarges
+    2x, where a prepared point, known to its original pixel only, may land one network pixel off."""
+    out, _ = prepared
+    prepared_only, lidar_only = tmp_path / "prepared_only", tmp_path / "lidar_only"
+    shutil.copytree(out, prepared_only)  # follows the samples/ link: a private copy to prune
+    shutil.rmtree(prepared_only / "samples" / "LIDAR_TOP")
+    shutil.copytree(out, lidar_only, symlinks=True)
+    shutil.rmtree(lidar_only / "depth")
+    for image_size in ([32, 32], [32, 64]):
+        from_files, from_lidar = _depth_targets(prepared_only, image_size), _depth_targets(lidar_only, image_size)
+        assert len(from_files) == 4 and all((d > 0).sum() == 2 * 3 for d in from_lidar)  # 2 points, 3 frames
+        for a, b in zip(from_files, from_lidar):
+            if image_size == [32, 32]:
+                assert np.array_equal(a, b)
+            else:
+                assert sorted(a[a > 0]) == sorted(b[b > 0])  # the same depths (float32 both ways) ...
+                for index in zip(*np.nonzero(a)):  # ... each within one pixel of the projected one
+                    t, c, row, col = index
+                    assert b[t, c, max(row - 1, 0):row + 2, max(col - 1, 0):col + 2].max() == a[index]
 
 def _files(root: Path) -> dict[str, bytes]:
     return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))

@@ -23,6 +23,10 @@ depth           (B, T, N, H, W)             float32  *optional*: camera-z metres
 ==============  ==========================  =======  =============================================
 
 Optional keys (``depth``) are not in ``TENSOR_KEYS``: a consumer checks ``"depth" in batch``.
+The Cam4DOcc reader takes ``depth`` from the ``data prepare --depth`` files when a key frame has
+one (original-pixel rows mapped through ``img_aug``: equal to projecting the sweep while each
+original pixel maps into one network pixel, else different at some pixels), else projects the
+LiDAR sweep itself.
 
 Metadata (lists of length B): ``sequence_id`` (str), ``present_token`` (str), ``dataset`` (str).
 """

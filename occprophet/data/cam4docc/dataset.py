@@ -19,8 +19,10 @@ One sample (the contract of ``data/batch.py``, without the batch dimension):
   targets for a depth-supervision loss -- the camera-z distance (m) of the nearest LiDAR point of
   that key frame's sweep (``info["lidar_path"]``, float32 rows of :data:`LIDAR_COLUMNS`) at each
   network pixel (``img_aug @ K @ inv(cam_to_ego)``, pixel (i, j) covers [j, j+1) x [i, i+1)), 0 where
-  no point lands; points nearer than ``min_depth`` are dropped.  "auto" produces it for windows
-  whose observed frames all have their LiDAR file, "on" requires the files, "off" never reads them.
+  no point lands; points nearer than ``min_depth`` are dropped.  A key frame with a prepared depth
+  file (``<root>/depth/<lidar_token>.npz``, ``data prepare --depth``) takes its targets from it
+  instead (``depth.prepared_depth_image``).  "auto" produces it for windows whose observed frames
+  all have a prepared depth or LiDAR file, "on" requires them, "off" never reads them.
 
 Where the files are: ``layout.py``; which windows: ``windows.py``; label formats: ``labels.py``;
 depth targets: ``depth.py``.
@@ -45,7 +47,7 @@ from torch.utils.data import Dataset
 from ...config import Config
 from ..batch import sequence_frames
 from ..transforms import augmentation_rng, draw_augmentation
-from .cameras import read_cameras
+from .cameras import has_depth_source, prepared_depth_file, read_cameras
 from .depth import DEPTH_MODES, LIDAR_COLUMNS, MIN_DEPTH
 from .labels import (SEGMENTATION_TASKS, dense_labels, fine_occupancy, read_ragged_labels, read_window_labels,
                      write_compact)
@@ -77,7 +79,7 @@ class Cam4DOccDataset(Dataset):
         dataset: ``"nuscenes"`` or ``"lyft"``; default ``cfg.data.dataset``.
         depth: the optional ``depth`` targets (module docstring): ``None`` (default) follows
             ``cfg.data.depth_targets`` -- "auto": for each window whose observed frames all have
-            their LiDAR file, "on" (= ``True``): always, a missing file is an error (or, with
+            a prepared depth or LiDAR file, "on" (= ``True``): always, a missing file is an error (or, with
             ``on_error="skip"``, a skipped window), "off" (= ``False``): never.
         lidar_columns: float32 values per LiDAR point in the sweep files (x, y, z first).
         min_depth: depth targets keep LiDAR points with camera z above this (m).
@@ -167,10 +169,10 @@ class Cam4DOccDataset(Dataset):
         return self.files.lidar(info)
 
     def _wants_depth(self, observed: list[dict]) -> bool:
-        """Whether a window with these observed infos gets ``depth`` (auto: all LiDAR files exist)."""
+        """Whether a window with these observed infos gets ``depth`` (auto: every frame has a source)."""
         if self.depth is not None:
             return self.depth
-        return all("lidar_path" in info and self.lidar_path(info).is_file() for info in observed)
+        return all(has_depth_source(self.files, info, self.min_depth) for info in observed)
 
     def label_paths(self, present: dict) -> dict[str, Path]:
         return self.files.labels(present)
@@ -182,7 +184,8 @@ class Cam4DOccDataset(Dataset):
         infos = [self.infos[i] for i in window]
         absent, lacking_cams = missing_inputs(self.files, infos[:self.past], self.cfg.cameras.names,
                                               self.files.label_files(infos[self.past - 1], self.label_format,
-                                                                     self.task in SEGMENTATION_TASKS), self.depth,
+                                                                     self.task in SEGMENTATION_TASKS),
+                                              self.min_depth if self.depth else None,
                                               [self.files.fine(info) for info in infos] if self.fine else [])
         if absent or lacking_cams:
             key = label_key(infos[self.past - 1])
@@ -254,17 +257,18 @@ class Cam4DOccDataset(Dataset):
 
 
 def missing_inputs(files: DatasetFiles, observed: list[dict], cameras: list[str], label_files: list[Path],
-                   depth: bool | None, fine_files: list[Path]) -> tuple[list[str], list[str]]:
-    """What a window lacks on disk: (absent files and, when ``depth``, infos without a lidar_path;
+                   depth_min: float | None, fine_files: list[Path]) -> tuple[list[str], list[str]]:
+    """What a window lacks on disk: (absent files and, when depth targets are required (``depth_min``
+    = their min_depth, else None), infos with neither a prepared depth file nor a lidar_path;
     the cameras missing from an observed info)."""
     needed = [files.image(info["cams"][c]) for info in observed for c in cameras if c in info["cams"]]
     needed += label_files
-    if depth:
-        needed += [files.lidar(info) for info in observed if "lidar_path" in info]
+    projected = [info for info in observed
+                 if depth_min is not None and prepared_depth_file(files, info, depth_min) is None]
+    needed += [files.lidar(info) for info in projected if "lidar_path" in info]
     needed += fine_files
     absent = [str(p) for p in needed if not p.is_file()]
-    if depth:
-        absent += [f"info {info['token']!r} has no lidar_path" for info in observed if "lidar_path" not in info]
+    absent += [f"info {info['token']!r} has no lidar_path" for info in projected if "lidar_path" not in info]
     lacking_cams = [c for c in cameras for info in observed if c not in info["cams"]]
     return absent, lacking_cams
 

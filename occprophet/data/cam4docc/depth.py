@@ -3,12 +3,16 @@
 The target at a network pixel is the camera-z distance (m) of the nearest LiDAR point of that key
 frame's sweep (``info["lidar_path"]``, float32 rows of :data:`LIDAR_COLUMNS`) landing in it
 (``img_aug @ K @ inv(cam_to_ego)``, pixel (i, j) covers [j, j+1) x [i, i+1)), 0 where no point
-lands; points nearer than ``min_depth`` are dropped.
+lands; points nearer than ``min_depth`` are dropped.  ``occprophet data prepare --depth`` stores the
+same targets per key frame at the original image resolution (``<root>/depth/<lidar_token>.npz``);
+the reader maps those through ``img_aug`` (:func:`prepared_depth_image`) instead of projecting the
+sweep when the file exists.
 """
 
 from __future__ import annotations
 
 import os
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -78,3 +82,49 @@ def project_depth(points: np.ndarray, cam_to_lidar: np.ndarray, intrinsic: np.nd
     return out
 
 
+
+def read_prepared_depth(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """``{camera: (K, 3) float32 (row, col, depth_m)}`` of one ``data prepare --depth`` file
+    (``<root>/depth/<lidar_token>.npz``, rows at the original image resolution)."""
+    path = Path(path)
+    if not path.is_file():
+        raise missing(path, "prepared depth file")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            cams = {name: data[name] for name in data.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as err:
+        raise Cam4DOccDataError(path, f"cannot read prepared depth file ({type(err).__name__}: {err})") from err
+    for name, rows in cams.items():
+        if rows.ndim != 2 or rows.shape[1] != 3:
+            raise Cam4DOccDataError(path, f"{name}: rows of shape {rows.shape}, expected (K, 3) (row, col, depth)")
+    return cams
+
+
+def prepared_depth_image(rows: np.ndarray, img_aug: np.ndarray, image_hw: tuple[int, int]) -> np.ndarray:
+    """Sparse depth image (H, W) float32 of one camera from its prepared original-pixel rows.
+
+    The centre ``(col + 0.5, row + 0.5)`` of each original pixel goes through ``img_aug`` to network
+    pixel ``(floor(v), floor(u))``; each pixel keeps its smallest depth.  This equals
+    :func:`project_depth` of the sweep whenever ``img_aug`` maps every original pixel into a single
+    network pixel (no resize, or shrinking by 1/n with a whole-pixel crop, as nuScenes' test-time
+    1600x900 -> 800x450 -> bottom 448 rows); otherwise (enlarging, or a fractional train-time
+    scale) some pixels differ: a point may land in a neighbouring network pixel, or a nearer point
+    of a shared original pixel hide it, as the file keeps only the nearest point of each original
+    pixel, not where in it that point fell.
+    """
+    h, w = (int(v) for v in image_hw)
+    out = np.zeros((h, w), np.float32)
+    rows = np.asarray(rows, np.float64).reshape(-1, 3)
+    if not len(rows):
+        return out
+    aug = np.asarray(img_aug, np.float64)
+    uvw = np.stack([rows[:, 1] + 0.5, rows[:, 0] + 0.5, np.ones(len(rows))], 1) @ aug.T
+    u, v = uvw[:, 0] / uvw[:, 2], uvw[:, 1] / uvw[:, 2]
+    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+    u, v, z = u[inside], v[inside], rows[inside, 2].astype(np.float32)
+    pixel = np.floor(v).astype(np.int64) * w + np.floor(u).astype(np.int64)
+    nearest = np.full(h * w, np.inf, np.float32)
+    np.minimum.at(nearest, pixel, z)
+    hit = np.isfinite(nearest)
+    out.reshape(-1)[hit] = nearest[hit]
+    return out

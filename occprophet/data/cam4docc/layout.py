@@ -5,6 +5,7 @@ On-disk layout (reference ``cam4docc_benchmark.md`` §1; ``root`` = ``cfg.data.r
     <root>/nuscenes_occ_infos_{train,val}.pkl        OpenOccupancy infos (lyft: lyft_occ_infos_*.pkl)
     <root>/samples/CAM_*/<file>.jpg                  camera key frames (lyft: <root>/images/<file>.jpeg)
     <root>/samples/LIDAR_TOP/<file>.pcd.bin          LiDAR key frames, optional (lyft: <root>/lidar/<file>.bin)
+    <root>/depth/<lidar_token>.npz                   prepared depth targets, optional (depth.py)
     <label_root>/GMO/{segmentation,instance,flow}/<scene_token>_<lidar_token>.npz     (lyft: GMO_lyft)
     <label_root>/GMO_compact/<scene_token>_<lidar_token>.npz                    our compact format
     <occ_root>/scene_<scene_token>/occupancy/<lidar_token>.npy                  nuScenes-Occupancy
@@ -220,6 +221,10 @@ class DatasetFiles:
 
     def fine(self, info: dict) -> Path:
         return self.occ_root / f"scene_{info['scene_token']}" / "occupancy" / f"{info['lidar_token']}.npy"
+
+    def prepared_depth(self, info: dict) -> Path:
+        """``<root>/depth/<lidar_token>.npz``, written by ``occprophet data prepare --depth``."""
+        return self.root / "depth" / f"{info['lidar_token']}.npz"
 
 
 def info_paths_of(root: Path, layout: Layout, split: str,
