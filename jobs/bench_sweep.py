@@ -38,7 +38,7 @@ def main() -> int:
 
     from occprophet.sweep.run import SweepSettings, run_sweep
     from occprophet.sweep.spec import SweepPlan, load_spec
-    from occprophet.train.service import start_local_ray
+    from occprophet.train.driver import start_local_ray
 
     root = Path(args.out or tempfile.mkdtemp(prefix="bench_sweep_"))
     root.mkdir(parents=True, exist_ok=True)
