@@ -6,9 +6,9 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "occprophet"
 
-#: modules over the size limit, owned by other work (split there, then drop them from here)
-LONG_MODULES = {"data/cam4docc.py", "data/synthetic/scene.py", "data/synthetic/render.py"}
-LONG_CLASSES = {"data/cam4docc.py:Cam4DOccDataset"}
+#: modules and classes allowed over the size limits (none left: add one only with a reason)
+LONG_MODULES: set[str] = set()
+LONG_CLASSES: set[str] = set()
 MAX_MODULE_LINES, MAX_CLASS_LINES = 450, 200
 
 

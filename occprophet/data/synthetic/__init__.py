@@ -13,7 +13,8 @@ from .labels import (BoxTracks, build_tracks, constant_velocity_occupancy, ego_m
                      occupancy_and_flow)
 from .pictures import show
 from .render import render as render_scene
-from .scene import AGENT_CLASSES, STATIC_CLASSES, Scene, generate_scene, make_scene, scene_rng
+from .agents import AGENT_CLASSES
+from .scene import STATIC_CLASSES, Scene, generate_scene, make_scene, scene_rng
 
 __all__ = [
     "SyntheticDataset", "SyntheticSequence", "bench", "collate", "generate_sequence", "scene_extent",

@@ -21,26 +21,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..rig import LIDAR_HEIGHT
+from .agents import place_agents
+from .road import Road, integrate_speed, smoothstep
 
-#: movable agent classes (all are GMO: vehicle.* / human.* in Cam4DOcc terms)
-AGENT_CLASSES = ("car", "truck", "pedestrian", "cyclist")
 #: static structure classes (GSO in the 3-class tasks)
 STATIC_CLASSES = ("building", "wall", "pole", "barrier", "vegetation")
 SPLIT_IDS = {"train": 0, "val": 1, "test": 2}
-
-# (length, width, height) ranges per agent class
-_AGENT_SIZES = {
-    "car": ((3.9, 4.9), (1.7, 2.0), (1.4, 1.7)),
-    "truck": ((6.0, 10.0), (2.3, 2.6), (2.8, 3.8)),
-    "pedestrian": ((0.5, 0.8), (0.5, 0.7), (1.5, 1.9)),
-    "cyclist": ((1.6, 1.9), (0.6, 0.8), (1.5, 1.8)),
-}
-_CAR_PALETTE = np.array([
-    [0.92, 0.92, 0.92], [0.08, 0.08, 0.09], [0.5, 0.52, 0.55], [0.72, 0.73, 0.75],
-    [0.7, 0.1, 0.1], [0.12, 0.22, 0.55], [0.15, 0.35, 0.2], [0.85, 0.75, 0.2],
-    [0.55, 0.3, 0.15], [0.9, 0.45, 0.1],
-], dtype=np.float32)
-
 
 def scene_rng(seed: int, split: str, index: int) -> np.random.Generator:
     """The one generator a scene is drawn from: a ``SeedSequence`` of (seed, split id, index).
@@ -53,56 +39,6 @@ def scene_rng(seed: int, split: str, index: int) -> np.random.Generator:
         raise ValueError(f"sequence index must be >= 0, got {index}")
     return np.random.default_rng(np.random.SeedSequence([int(seed), SPLIT_IDS[split], int(index),
                                                          0x5EED]))
-
-
-# --------------------------------------------------------------------------------------- road
-
-@dataclass(frozen=True)
-class Road:
-    """A constant-curvature road: centre line from the origin heading +x."""
-
-    curvature: float = 0.0  # 1/m, > 0 turns left
-    lane_width: float = 3.5
-    lanes_per_direction: int = 2
-    parking: tuple[bool, bool] = (True, True)  # a parking strip on the (right, left) side
-    parking_width: float = 2.3
-    sidewalk_width: float = 3.0
-    dashed_period: float = 9.0  # lane-divider dash + gap, metres
-    dash_length: float = 3.0
-
-    def edge(self, side: int) -> float:
-        """|d| of the kerb on ``side`` (-1 right, +1 left)."""
-        park = self.parking[0 if side < 0 else 1]
-        return self.lanes_per_direction * self.lane_width + (self.parking_width if park else 0.0)
-
-    def lane_centre(self, lane: int, direction: int) -> float:
-        """d of lane ``lane`` (0 = next to the centre line) of ``direction`` (+1 own, -1 oncoming)."""
-        return -direction * (lane + 0.5) * self.lane_width
-
-    def to_world(self, s, d):
-        """Road (s, d) -> world (x, y, heading of the centre line at s)."""
-        s = np.asarray(s, dtype=np.float64)
-        d = np.asarray(d, dtype=np.float64)
-        k = self.curvature
-        if abs(k) < 1e-9:
-            return s.copy(), d.copy(), np.zeros_like(s)
-        r = 1.0 / k
-        heading = s * k
-        x = (r - d) * np.sin(heading)
-        y = r - (r - d) * np.cos(heading)
-        return x, y, heading
-
-    def to_road(self, x, y):
-        """World (x, y) -> road (s, d), exact inverse of :meth:`to_world` (|s| < pi / |k|)."""
-        k = self.curvature
-        if abs(k) < 1e-9:
-            return x, y
-        r = 1.0 / k
-        qx, qy = x, y - r
-        sgn = 1.0 if r > 0 else -1.0
-        s = r * np.arctan2(qx * sgn, -qy * sgn)
-        d = r - sgn * np.sqrt(qx * qx + qy * qy)
-        return s, d
 
 
 # -------------------------------------------------------------------------------------- scene
@@ -156,20 +92,6 @@ def pose_matrix(x: float, y: float, z: float, yaw: float) -> np.ndarray:
     return m
 
 
-def _integrate_speed(v0: float, accel: float, times: np.ndarray, vmax: float = 14.0,
-                     sub: int = 16) -> tuple[np.ndarray, np.ndarray]:
-    """Distance and speed at ``times`` for v' = accel, v clipped to [0, vmax]."""
-    fine = np.linspace(0.0, times[-1], (len(times) - 1) * sub + 1)
-    v = np.clip(v0 + accel * fine, 0.0, vmax)
-    dist = np.concatenate([[0.0], np.cumsum(0.5 * (v[1:] + v[:-1]) * np.diff(fine))])
-    return dist[::sub], v[::sub]
-
-
-def _smoothstep(x: np.ndarray) -> np.ndarray:
-    x = np.clip(x, 0.0, 1.0)
-    return x * x * (3 - 2 * x)
-
-
 def generate_scene(rng: np.random.Generator, num_frames: int, dt: float, extent: float,
                    name: str = "synthetic", present: int = 2, density: float = 1.0,
                    focus: float | None = None) -> Scene:
@@ -200,14 +122,14 @@ def generate_scene(rng: np.random.Generator, num_frames: int, dt: float, extent:
         v0, accel = 0.0, float(rng.choice([0.0, rng.uniform(0.5, 2.0)]))
     else:
         v0, accel = float(rng.uniform(1.0, 12.0)), float(np.clip(rng.normal(0.0, 1.2), -3.0, 2.0))
-    ego_s, ego_v = _integrate_speed(v0, accel, times, vmax=13.0)
+    ego_s, ego_v = integrate_speed(v0, accel, times, vmax=13.0)
     lane = int(rng.integers(road.lanes_per_direction))
     ego_d = np.full(num_frames, road.lane_centre(lane, +1))
     if road.lanes_per_direction > 1 and v0 > 4.0 and rng.random() < 0.2:
         target = lane + (1 if lane == 0 else -1)
         shift = road.lane_centre(target, +1) - ego_d[0]
         t0, length = rng.uniform(0, times[-1] * 0.6), rng.uniform(2.0, 3.5)
-        ego_d = ego_d + shift * _smoothstep((times - t0) / length)
+        ego_d = ego_d + shift * smoothstep((times - t0) / length)
     ego_s = ego_s - ego_s[present]  # present ego at s = 0
     ex, ey, eh = road.to_world(ego_s, ego_d)
     # heading follows the path: centre-line heading + lateral slip angle
@@ -220,7 +142,7 @@ def generate_scene(rng: np.random.Generator, num_frames: int, dt: float, extent:
     s_hi = float(max(ego_s.max(), 0.0) + extent)
 
     static, static_cls, static_col = _static_structure(rng, road, s_lo, s_hi, density)
-    agents = _agents(rng, road, times, s_lo, s_hi, ego_s, ego_d, ego_yaw, density, focus)
+    agents = place_agents(rng, road, times, s_lo, s_hi, ego_s, ego_d, ego_yaw, density, focus)
 
     # ---- appearance
     az = rng.uniform(0, 2 * math.pi)
@@ -326,184 +248,6 @@ def _static_structure(rng, road: Road, s_lo: float, s_hi: float, density: float)
 
 
 # ------------------------------------------------------------------------------------ agents
-
-def _agents(rng, road: Road, times, s_lo, s_hi, ego_s, ego_d, ego_yaw, density, focus=None):
-    S = len(times)
-    length = s_hi - s_lo
-    n_veh = rng.poisson(density * length / 100.0 * (4 + 3 * road.lanes_per_direction))
-    n_ped = rng.poisson(density * length / 100.0 * 7)
-    n_cyc = rng.poisson(density * length / 100.0 * 1.5)
-    kinds = ["vehicle"] * n_veh + ["pedestrian"] * n_ped + ["cyclist"] * n_cyc
-
-    ex, ey, _ = road.to_world(ego_s, ego_d)
-    ego_xy = np.stack([ex + 0.5 * np.cos(ego_yaw), ey + 0.5 * np.sin(ego_yaw)], axis=1)  # (S,2)
-    ego_r = 0.5 * math.hypot(4.9, 2.0)
-
-    placed_xy: list[np.ndarray] = []  # (S,2) each
-    placed_r: list[float] = []
-    out_boxes, out_alive, out_cls, out_col, out_beh = [], [], [], [], []
-    for kind in kinds:
-        lo, hi = s_lo, s_hi
-        if focus is not None and rng.random() < 0.5:
-            lo, hi = max(s_lo, -focus), min(s_hi, focus)  # the present ego is at s = 0
-        for _attempt in range(12):
-            track = _draw_agent(rng, kind, road, times, lo, hi)
-            if track is None:
-                break
-            boxes, alive, cls, behaviour = track
-            xy = boxes[:, :2]
-            r = 0.5 * math.hypot(boxes[0, 3], boxes[0, 4])
-            if np.any(np.linalg.norm(xy - ego_xy, axis=1) < r + ego_r + 0.6):
-                continue
-            if placed_xy:
-                others = np.stack(placed_xy)  # (K,S,2)
-                dist = np.linalg.norm(others - xy[None], axis=2)  # (K,S)
-                if np.any(dist < (np.array(placed_r)[:, None] + r + 0.3)):
-                    continue
-            placed_xy.append(xy)
-            placed_r.append(r)
-            out_boxes.append(boxes)
-            out_alive.append(alive)
-            out_cls.append(cls)
-            out_col.append(_agent_color(rng, AGENT_CLASSES[cls]))
-            out_beh.append(behaviour)
-            break
-    if not out_boxes:
-        return {"boxes": np.zeros((0, S, 7)), "alive": np.zeros((0, S), bool),
-                "cls": np.zeros(0, np.int8), "color": np.zeros((0, 3), np.float32), "behaviour": []}
-    return {"boxes": np.stack(out_boxes), "alive": np.stack(out_alive),
-            "cls": np.array(out_cls, np.int8), "color": np.stack(out_col).astype(np.float32),
-            "behaviour": out_beh}
-
-
-def _agent_color(rng, cls_name: str) -> np.ndarray:
-    if cls_name in ("car", "truck"):
-        c = _CAR_PALETTE[rng.integers(len(_CAR_PALETTE))]
-        return np.clip(c + rng.uniform(-0.04, 0.04, 3), 0, 1)
-    return rng.uniform(0.1, 0.9, 3)
-
-
-def _size(rng, cls_name):
-    (l0, l1), (w0, w1), (h0, h1) = _AGENT_SIZES[cls_name]
-    return rng.uniform(l0, l1), rng.uniform(w0, w1), rng.uniform(h0, h1)
-
-
-def _draw_agent(rng, kind, road: Road, times, s_lo, s_hi):
-    """One agent's (S, 7) world boxes, alive mask, class index and behaviour name."""
-    S = len(times)
-    alive = np.ones(S, bool)
-    s0 = rng.uniform(s_lo, s_hi)
-    if kind == "vehicle":
-        cls_name = "truck" if rng.random() < 0.2 else "car"
-        l, w, h = _size(rng, cls_name)
-        u = rng.random()
-        direction = 1 if rng.random() < 0.55 else -1
-        lane = int(rng.integers(road.lanes_per_direction))
-        d = np.full(S, road.lane_centre(lane, direction))
-        if u < 0.25:
-            sides = [s_ for s_ in ((-1, 1) if direction > 0 else (1, -1))
-                     if road.parking[0 if s_ < 0 else 1]]
-            if sides:
-                side = sides[0]
-                d = np.full(S, side * (road.edge(side) - road.parking_width / 2))
-                boxes = _road_boxes(road, np.full(S, s0), d, h, l, w, -side, rng.normal(0, 0.03))
-                return boxes, alive, AGENT_CLASSES.index(cls_name), "parked"
-            u = 0.3  # no parking strip: drive instead
-        if u < 0.6:
-            behaviour = "cruise"
-            dist, _ = _integrate_speed(rng.uniform(3, 14), 0.0, times)
-        elif u < 0.72:
-            behaviour = "brake"
-            dist, _ = _integrate_speed(rng.uniform(5, 12), -rng.uniform(2, 5), times)
-        elif u < 0.8:
-            behaviour = "accelerate"
-            dist, _ = _integrate_speed(rng.uniform(0, 2), rng.uniform(1, 2.5), times)
-        elif u < 0.9 and road.lanes_per_direction > 1:
-            behaviour = "lane_change"
-            dist, _ = _integrate_speed(rng.uniform(5, 13), 0.0, times)
-            target = lane + (1 if lane == 0 else -1)
-            shift = road.lane_centre(target, direction) - d[0]
-            t0, dur = rng.uniform(0, times[-1] * 0.7), rng.uniform(2.0, 3.5)
-            d = d + shift * _smoothstep((times - t0) / dur)
-        else:
-            behaviour = "turn"
-            speed = rng.uniform(3, 7)
-            omega = rng.choice([-1, 1]) * rng.uniform(0.25, 0.5)
-            t_turn = rng.uniform(0, times[-1])
-            x0, y0, hd = road.to_world(np.array([s0]), d[:1])
-            yaw0 = hd[0] + (0 if direction > 0 else math.pi)
-            return (_unicycle(x0[0], y0[0], yaw0, speed, omega, t_turn, times, h, l, w), alive,
-                    AGENT_CLASSES.index(cls_name), behaviour)
-        s = s0 + direction * dist
-        return _road_boxes(road, s, d, h, l, w, direction, 0.0, times), alive, \
-            AGENT_CLASSES.index(cls_name), behaviour
-    if kind == "pedestrian":
-        l, w, h = _size(rng, "pedestrian")
-        side = int(rng.choice([-1, 1]))
-        edge = road.edge(side)
-        u = rng.random()
-        if u < 0.2:
-            behaviour = "cross"
-            speed = rng.uniform(1.0, 1.6)
-            d_start = side * (edge + 0.5)
-            d = d_start - side * speed * (times - rng.uniform(-2, times[-1]))
-            d = np.clip(d, -road.edge(-1) - 0.5, road.edge(1) + 0.5)
-            s = np.full(S, s0)
-            yaw = -side * math.pi / 2 + rng.normal(0, 0.1)
-            boxes = _road_boxes(road, s, d, h, l, w, 1, yaw)
-            return boxes, alive, AGENT_CLASSES.index("pedestrian"), behaviour
-        d_walk = side * (edge + rng.uniform(0.9, max(1.0, road.sidewalk_width - 1.4)))
-        if u < 0.45:
-            behaviour = "stand"
-            return (_road_boxes(road, np.full(S, s0), np.full(S, d_walk), h, l, w, 1,
-                                rng.uniform(-math.pi, math.pi)), alive,
-                    AGENT_CLASSES.index("pedestrian"), behaviour)
-        behaviour = "walk"
-        direction = int(rng.choice([-1, 1]))
-        s = s0 + direction * rng.uniform(0.8, 1.8) * times
-        if rng.random() < 0.2:  # goes into / comes out of a building door
-            k = int(rng.integers(1, S))
-            if rng.random() < 0.5:
-                behaviour, alive[k:] = "walk_then_gone", False
-            else:
-                behaviour, alive[:k] = "appears_then_walk", False
-        return (_road_boxes(road, s, np.full(S, d_walk), h, l, w, direction, 0.0, times), alive,
-                AGENT_CLASSES.index("pedestrian"), behaviour)
-    # cyclist
-    l, w, h = _size(rng, "cyclist")
-    direction = 1 if rng.random() < 0.6 else -1
-    side = -direction
-    d = np.full(S, side * (road.lanes_per_direction * road.lane_width - 0.8))
-    dist, _ = _integrate_speed(rng.uniform(3, 7), 0.0, times)
-    return (_road_boxes(road, s0 + direction * dist, d, h, l, w, direction, 0.0, times), alive,
-            AGENT_CLASSES.index("cyclist"), "ride")
-
-
-def _road_boxes(road: Road, s, d, h, l, w, direction, yaw_offset, times=None):
-    x, y, heading = road.to_world(s, d)
-    yaw = heading + (0.0 if direction > 0 else math.pi) + yaw_offset
-    if times is not None and len(times) > 1:
-        ds = np.gradient(s, times)
-        dd = np.gradient(d, times)
-        moving = np.abs(ds) > 0.3
-        yaw = yaw + np.where(moving, np.arctan2(dd * np.sign(ds + 1e-12), np.abs(ds) + 1e-9), 0.0)
-    n = len(x)
-    return np.stack([x, y, np.full(n, h / 2), np.full(n, l), np.full(n, w), np.full(n, h),
-                     np.broadcast_to(yaw, (n,)).astype(np.float64)], axis=1)
-
-
-def _unicycle(x0, y0, yaw0, speed, omega, t_turn, times, h, l, w):
-    """Constant speed; constant yaw rate ``omega`` from ``t_turn`` on (a turn off the road)."""
-    fine = np.linspace(0, times[-1], (len(times) - 1) * 16 + 1)
-    yaw = yaw0 + omega * np.clip(fine - t_turn, 0, None)
-    step = np.diff(fine)
-    ym = 0.5 * (yaw[1:] + yaw[:-1])
-    x = x0 + np.concatenate([[0], np.cumsum(speed * np.cos(ym) * step)])
-    y = y0 + np.concatenate([[0], np.cumsum(speed * np.sin(ym) * step)])
-    x, y, yaw = x[::16], y[::16], yaw[::16]
-    n = len(x)
-    return np.stack([x, y, np.full(n, h / 2), np.full(n, l), np.full(n, w), np.full(n, h), yaw], axis=1)
-
 
 def make_scene(boxes: np.ndarray, ego_poses: np.ndarray, dt: float = 0.5,
                agent_class: np.ndarray | None = None, alive: np.ndarray | None = None,

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .scene import AGENT_CLASSES, STATIC_CLASSES, Scene
+from .agents import AGENT_CLASSES
+from .scene import STATIC_CLASSES, Scene
 
 _B_BUILDING, _B_POLE = STATIC_CLASSES.index("building"), STATIC_CLASSES.index("pole")
 _A_CAR, _A_TRUCK = AGENT_CLASSES.index("car"), AGENT_CLASSES.index("truck")
