@@ -12,12 +12,11 @@ sweep when the file exists.
 from __future__ import annotations
 
 import os
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
-from .layout import Cam4DOccDataError, missing
+from .layout import Cam4DOccDataError, load_npz, missing
 
 #: float32 values per point of a LiDAR sweep file: x, y, z (LiDAR frame, m), intensity, ring index
 #: (nuScenes ``.pcd.bin``; Lyft's nuScenes-format ``.bin`` has the same 5 columns)
@@ -86,14 +85,7 @@ def project_depth(points: np.ndarray, cam_to_lidar: np.ndarray, intrinsic: np.nd
 def read_prepared_depth(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """``{camera: (K, 3) float32 (row, col, depth_m)}`` of one ``data prepare --depth`` file
     (``<root>/depth/<lidar_token>.npz``, rows at the original image resolution)."""
-    path = Path(path)
-    if not path.is_file():
-        raise missing(path, "prepared depth file")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            cams = {name: data[name] for name in data.files}
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as err:
-        raise Cam4DOccDataError(path, f"cannot read prepared depth file ({type(err).__name__}: {err})") from err
+    cams = load_npz(path, "prepared depth file")
     for name, rows in cams.items():
         if rows.ndim != 2 or rows.shape[1] != 3:
             raise Cam4DOccDataError(path, f"{name}: rows of shape {rows.shape}, expected (K, 3) (row, col, depth)")

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..npz import save_npz
-from .layout import Cam4DOccDataError, lidar_to_global, missing
+from .layout import Cam4DOccDataError, lidar_to_global, load_npz, missing
 
 COMPACT_VERSION = 1
 #: ``data.task`` values whose occupancy uses the Cam4DOcc segmentation (box) labels
@@ -218,13 +218,7 @@ def write_compact(path: Path, labels: WindowLabels, label_shape, feature_shape) 
 
 def read_compact_labels(path: Path, frames: int, label_shape, feature_shape,
                         need_seg: bool = True) -> WindowLabels:
-    if not path.is_file():
-        raise missing(path, "compact label file")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            z = {k: data[k] for k in data.files}
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as err:
-        raise Cam4DOccDataError(path, f"cannot read compact label file ({type(err).__name__}: {err})") from err
+    z = load_npz(path, "compact label file")
     lacking = [k for k in ("version", "label_shape", "feature_shape", "seg_counts", "seg_delta",
                            "seg_class", "flow_counts", "flow_delta", "flow_vector") if k not in z]
     if lacking:

@@ -21,6 +21,7 @@ from __future__ import annotations
 import errno
 import os
 import pickle
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable
@@ -38,6 +39,19 @@ class Cam4DOccDataError(ValueError):
 def missing(path: str | os.PathLike, what: str) -> FileNotFoundError:
     """The ``FileNotFoundError`` (``.filename`` = ``path``) for an absent ``what`` file."""
     return FileNotFoundError(errno.ENOENT, f"{what} not found", str(path))
+
+
+def load_npz(path: str | os.PathLike, what: str) -> dict[str, np.ndarray]:
+    """Every array of the ``what`` file at ``path`` (no pickles); a missing or unreadable file is
+    an error that names it."""
+    path = Path(path)
+    if not path.is_file():
+        raise missing(path, what)
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {name: data[name] for name in data.files}
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as err:
+        raise Cam4DOccDataError(path, f"cannot read {what} ({type(err).__name__}: {err})") from err
 
 
 # ----------------------------------------------------------------------------------- layouts
