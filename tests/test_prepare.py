@@ -389,15 +389,19 @@ def test_rerun_verifies_and_rejects_other_label_args(prepared, raw):
 
 
 def test_kill_and_rerun(cluster, prepared, raw, tmp_path):
-    """A real ``occprophet data prepare`` process on the module's cluster, killed mid-way, then
-    rerun: finished windows are verified, not redone; nothing half-written is left."""
+    """A real ``occprophet data prepare`` process, killed mid-way, then rerun: finished windows
+    are verified, not redone; nothing half-written is left.  The killed process runs its own
+    embedded Ray in its process group, so the kill takes its scene task with it (on a shared
+    cluster the task of a dead driver runs on until Ray reaps the job, racing the rerun)."""
     out = tmp_path / "killed"
     compact = out / "cam4docc" / "GMO_compact"
     cmd = [sys.executable, "-m", "occprophet.cli", "data", "prepare", "--root", str(raw), "--out", str(out),
            "--version", "v1.0-mini", "--preset", "cpu-smoke", *GRID_ARGS, "--workers", "1",
-           "--address", cluster, "--pace-s", "0.5"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
-    deadline = time.time() + 90
+           "--pace-s", "0.5"]
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
+                            env=env)
+    deadline = time.time() + 180
     while time.time() < deadline and len(list(compact.glob("*.npz"))) < 2 and proc.poll() is None:
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)
