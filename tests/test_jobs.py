@@ -52,6 +52,17 @@ def head(tmp_path_factory):
     stop_group(proc)  # exactly what this test started: the `ray start --block` group
 
 
+def _submit(submit: list[str], env: dict) -> subprocess.CompletedProcess:
+    """``ray job submit``, again while the head says its job agent has not registered yet (it
+    answers ``ray job list`` before the node's agent takes submissions; seconds under load)."""
+    deadline = time.time() + 120
+    while True:
+        done = subprocess.run(submit, env=env, capture_output=True, text=True, timeout=900)
+        if done.returncode == 0 or "No available agent" not in done.stderr or time.time() > deadline:
+            return done
+        time.sleep(3)
+
+
 def test_ray_job_submit_trains_on_the_cluster(head, tmp_path):
     address, env = head
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
@@ -60,7 +71,7 @@ def test_ray_job_submit_trains_on_the_cluster(head, tmp_path):
               "--max-steps", "2", "--set", "train.val_every=2", "--set", "data.train_sequences=4",
               "--set", "data.val_sequences=1", "--storage", str(tmp_path / "ray"),
               "--mlflow-uri", uri]
-    done = subprocess.run(submit, env=env, capture_output=True, text=True, timeout=900)
+    done = _submit(submit, env)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
     assert "succeeded" in done.stdout + done.stderr
     assert "run submitted: 2 steps" in done.stdout
@@ -86,7 +97,7 @@ def test_ray_job_submit_runs_a_sweep(head, tmp_path):
               "--set", "data.val_sequences=1", "--set", "train.figures=false", "--workers", "1",
               "--cpus-per-worker", "1", "--gpus-per-worker", "0",
               "--storage", str(tmp_path / "sweeps"), "--mlflow-uri", uri]
-    done = subprocess.run(submit, env=env, capture_output=True, text=True, timeout=900)
+    done = _submit(submit, env)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
     assert "| OccProphet | 1/1 |" in done.stdout
     client = MlflowClient(uri)
