@@ -66,13 +66,13 @@ def _cmd_benchmark(args: argparse.Namespace, cfg) -> int:
     phases = (["forward"] if args.forward_only else ["train"] if args.train_only
               else ["forward", "train"])
     threads = args.threads or __import__("torch").get_num_threads()
-    _log(f"benchmark {cfg.preset} part={args.part} device={device} threads={threads} "
+    log(f"benchmark {cfg.preset} part={args.part} device={device} threads={threads} "
          f"repeat={args.repeat} warmup={args.warmup} (one fresh process per measurement)")
     variants = run_benchmark(args.preset, args.part, args.overrides, device=device,
                              repeat=args.repeat, warmup=args.warmup, threads=threads,
                              phases=phases, compare_ref=args.compare_ref,
                              compare_set=args.compare_set, profile_rows=args.profile_ops,
-                             log=_log)
+                             log=log)
     if not args.profile_ops:
         print(f"{cfg.preset} {args.part} on {device}, {threads} threads, "
               f"{args.repeat} fresh process(es) per phase and variant:")

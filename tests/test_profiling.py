@@ -133,3 +133,13 @@ def test_cli_profile_json_and_bad_input():
     assert bad.returncode == 2 and "model.representation" in bad.stderr and "'e4a'" in bad.stderr
     bad = _cli("profile", "--preset", "no-such-preset")
     assert bad.returncode == 2 and "unknown preset" in bad.stderr
+
+
+def test_benchmark_command_prints_min_median_and_peak(capsys):
+    """``profile --measure --part``: a fresh process measures, the table names phase and peak."""
+    from occprophet.cli import main
+
+    assert main(["profile", "--preset", "cpu-smoke", "--measure", "--part", "voxel-branch",
+                 "--repeat", "1", "--warmup", "0", "--threads", "1", "--forward-only"]) == 0
+    out = capsys.readouterr()
+    assert "forward" in out.out + out.err and "peak" in out.out + out.err, out
