@@ -422,7 +422,7 @@ def main(argv: list[str] | None = None) -> int:
     except RuntimeError as err:  # CheckpointError, TrackingError: say what, not a traceback
         from .tracking import TrackingError
         from .train.failures import PermanentTrainingError
-        from .train.steps import CheckpointError
+        from .train.errors import CheckpointError
         if isinstance(err, (CheckpointError, TrackingError, PermanentTrainingError)):
             print(f"occprophet: error: {err}", file=sys.stderr)
             return 2

@@ -13,15 +13,21 @@ import pytest
 from mlflow import MlflowClient
 from process_groups import stop_group
 
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-a")]  # see pyproject: one Ray cluster per group
+# one xdist group per Ray module: its tests share one cluster, on one worker (README)
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-jobs")]
 REPO = Path(__file__).resolve().parents[1]
 RAY = str(Path(sys.executable).parent / "ray")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
+def _free_ports(n: int) -> list[int]:
+    """``n`` distinct free ports, all held until all are chosen."""
+    socks = [socket.socket() for _ in range(n)]
+    for s in socks:
         s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
 
 
 @pytest.fixture(scope="module")
@@ -30,11 +36,16 @@ def head(tmp_path_factory):
     env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(16),
            "RAY_USAGE_STATS_ENABLED": "0",
            "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "0"}  # SIGTERM at teardown: stop, not drain 30 s
-    port, dashboard = _free_port(), _free_port()
+    port, dashboard, agent, agent_grpc, runtime_env, metrics = _free_ports(6)
     log = open(tmp_path / "head.log", "w")
+    # every port our own: the agent's default HTTP port (52365) may belong to another cluster
+    # on this machine, and an agent that cannot bind it stays up without its job service, so
+    # every submission would answer "No available agent"
     proc = subprocess.Popen(
         [RAY, "start", "--head", "--block", f"--port={port}", "--node-ip-address=127.0.0.1",
          "--dashboard-host=127.0.0.1", f"--dashboard-port={dashboard}", "--num-cpus=2",
+         f"--dashboard-agent-listen-port={agent}", f"--dashboard-agent-grpc-port={agent_grpc}",
+         f"--runtime-env-agent-port={runtime_env}", f"--metrics-export-port={metrics}",
          "--disable-usage-stats"],
         env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     address = f"http://127.0.0.1:{dashboard}"

@@ -27,7 +27,8 @@ from occprophet.cli import main
 from occprophet.mlflow_server import BackendStoreError, check_backend_store, wait_healthy
 from occprophet.tracking import TrackingError, check_tracking
 
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-b")]  # see pyproject: one Ray cluster per group
+# one xdist group per Ray module: its tests share one cluster, on one worker (README)
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-mlflow")]
 REPO = Path(__file__).resolve().parents[1]
 OCCPROPHET = [sys.executable, "-m", "occprophet.cli"]
 SCORE = "val/iou_f_pooled/gmo"
@@ -218,21 +219,30 @@ def test_unreachable_tracking_server_fails_fast(tmp_path):
 
 # ---------------------------------------------------------------- training and sweep over HTTP
 
-def test_training_logs_over_http_into_postgres(server, postgres, tmp_path):
+def test_sweep_trains_and_logs_parent_and_child_runs_over_http_into_postgres(server, postgres, tmp_path):
+    """A one-trial sweep through the CLI: the parent and the trial's training run, their params,
+    metrics and checkpoint artifacts all go through the tracking server into PostgreSQL and the
+    server's artifact store (a plain training run logs through the same tracker)."""
     url, root, proc = server
-    done = _run(["train", *TINY, "--max-steps", "2", "--set", "train.val_every=2", "--workers", "1",
-                 "--name", "over-http", "--storage", str(tmp_path / "ray"), "--mlflow-uri", url],
-                tmp_path)
+    done = _run(
+        ["sweep", str(REPO / "tune_spaces" / "representation.yaml"), *TINY,
+         "--only", "e4a", "--max-steps", "2", "--set", "train.val_every=2",
+         "--workers", "1", "--cpus-per-worker", "1", "--gpus-per-worker", "0",
+         "--name", "team-sweep",
+         "--storage", str(tmp_path / "sweeps"), "--mlflow-uri", url], tmp_path, timeout=600)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     client = MlflowClient(url)  # REST only: nothing reads the database or the files directly
     exp = client.get_experiment_by_name("occprophet")
-    runs = client.search_runs([exp.experiment_id], "tags.`occprophet.run_name` = 'over-http'")
-    assert len(runs) == 1
-    run = runs[0]
-    assert run.info.status == "FINISHED"
+    parents = client.search_runs([exp.experiment_id], "tags.`occprophet.role` = 'sweep'")
+    assert len(parents) == 1 and parents[0].info.status == "FINISHED"
+    parent = parents[0].info.run_id
+    children = client.search_runs([exp.experiment_id], f"tags.`mlflow.parentRunId` = '{parent}'")
+    assert len(children) == 1  # one trial: several at once are covered on sqlite (test_sweep)
+    run = children[0]
+    assert run.info.status == "FINISHED" and SCORE in run.data.metrics
+    assert run.data.params["model.representation"] == "e4a"
     assert run.data.params["model.backbone"] == "r18"
-    assert run.data.params["data.train_sequences"] == "4"
-    assert SCORE in run.data.metrics and run.data.tags["preset"] == "cpu-smoke"
+    assert run.data.params["data.train_sequences"] == "4" and run.data.tags["preset"] == "cpu-smoke"
     assert run.info.artifact_uri.startswith("mlflow-artifacts:")  # served by the server
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id)}
     assert {"best_checkpoint", "config.yaml"} <= artifacts
@@ -250,27 +260,6 @@ def test_training_logs_over_http_into_postgres(server, postgres, tmp_path):
     group = [d for d in Path("/proc").glob("[0-9]*") if _pgid(d) == proc.pid]
     assert group and all(postgres.password not in (d / "cmdline").read_text(errors="replace")
                          for d in group)
-
-
-def test_sweep_logs_parent_and_child_runs(server, tmp_path):
-    url, _, _ = server
-    done = _run(
-        ["sweep", str(REPO / "tune_spaces" / "representation.yaml"), *TINY,
-         "--only", "e4a", "--max-steps", "2", "--set", "train.val_every=2",
-         "--workers", "1", "--cpus-per-worker", "1", "--gpus-per-worker", "0",
-         "--name", "team-sweep",
-         "--storage", str(tmp_path / "sweeps"), "--mlflow-uri", url], tmp_path, timeout=600)
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
-    client = MlflowClient(url)
-    exp = client.get_experiment_by_name("occprophet")
-    parents = client.search_runs([exp.experiment_id], "tags.`occprophet.role` = 'sweep'")
-    assert len(parents) == 1 and parents[0].info.status == "FINISHED"
-    parent = parents[0].info.run_id
-    children = client.search_runs([exp.experiment_id], f"tags.`mlflow.parentRunId` = '{parent}'")
-    assert len(children) == 1  # one trial: several at once are covered on sqlite (test_sweep)
-    assert children[0].data.params["model.representation"] == "e4a"
-    for child in children:
-        assert child.info.status == "FINISHED" and SCORE in child.data.metrics
 
 
 # ------------------------------------------------------------------- database outage mid-run

@@ -21,7 +21,8 @@ import pytest
 from mlflow import MlflowClient
 from process_groups import stop_group
 
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-b")]  # see pyproject: one Ray cluster per group
+# one xdist group per Ray module: its tests share one cluster, on one worker (README)
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-multinode")]
 RAY = str(Path(sys.executable).parent / "ray")
 WORKER_NODES = ("a", "b", "c")  # custom resource node_<name> tells them apart
 MAX_STEPS = 6

@@ -39,7 +39,8 @@ from occprophet.data.prepare.tables import PrepareDataError
 sys.path.insert(0, str(Path(__file__).parent))
 from raw_nuscenes import RawWriter, tok, yaw_quat  # noqa: E402
 
-pytestmark = pytest.mark.xdist_group("ray-c")  # one Ray cluster for the module (see pyproject)
+# one xdist group per Ray module: its tests share one cluster, on one worker (README)
+pytestmark = pytest.mark.xdist_group("ray-prepare")
 
 GRID = {"grid.lower": [-8.0, -8.0, -2.0], "grid.upper": [8.0, 8.0, 2.0], "grid.label_voxel": 0.5,
         "grid.feature_stride": 4}

@@ -1,7 +1,6 @@
 """Complexity of the paper-size models (counted on the meta device) and stage shapes."""
 
 import json
-import subprocess
 import sys
 
 import pytest
@@ -119,20 +118,16 @@ def test_measure_on_cpu_smoke():
         assert r[phase]["latency_ms"] > 0 and r[phase]["peak_memory_mb"] > 0
 
 
-def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "occprophet.cli", *args], capture_output=True,
-                          text=True, timeout=300)
-
-
-def test_cli_profile_json_and_bad_input():
-    done = _cli("profile", "--preset", "paper-nuscenes", "--json", "--compact")
-    assert done.returncode == 0, done.stderr
-    report = json.loads(done.stdout)
+def test_cli_profile_json_and_bad_input(capsys):
+    from occprophet.cli import main  # in process: a subprocess costs seconds of imports
+    assert main(["profile", "--preset", "paper-nuscenes", "--json", "--compact"]) == 0
+    report = json.loads(capsys.readouterr().out)
     assert {"params_m", "macs_g", "flops_g", "breakdown"} <= set(report)
-    bad = _cli("profile", "--preset", "cpu-smoke", "--set", "model.representation=voxel")
-    assert bad.returncode == 2 and "model.representation" in bad.stderr and "'e4a'" in bad.stderr
-    bad = _cli("profile", "--preset", "no-such-preset")
-    assert bad.returncode == 2 and "unknown preset" in bad.stderr
+    assert main(["profile", "--preset", "cpu-smoke", "--set", "model.representation=voxel"]) == 2
+    err = capsys.readouterr().err
+    assert "model.representation" in err and "'e4a'" in err
+    assert main(["profile", "--preset", "no-such-preset"]) == 2
+    assert "unknown preset" in capsys.readouterr().err
 
 
 def test_benchmark_command_prints_min_median_and_peak(capsys):

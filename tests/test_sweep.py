@@ -25,7 +25,8 @@ from occprophet.train.driver import RunSpec, start_local_ray
 
 REPO = Path(__file__).resolve().parents[1]
 SPACES = REPO / "tune_spaces"
-pytestmark = pytest.mark.xdist_group("ray-a")  # see pyproject: one Ray cluster per group
+# one xdist group per Ray module: its tests share one cluster, on one worker (README)
+pytestmark = pytest.mark.xdist_group("ray-sweep")
 SHRINK = ["data.train_sequences=8", "data.val_sequences=2", "train.max_steps=2",
           "train.val_every=2", "train.log_every=2", "train.warmup_iters=1", "train.figures=false"]
 
@@ -225,16 +226,15 @@ def test_component_sweep_logs_five_children_under_one_parent_and_the_table(compo
 
 
 @pytest.mark.slow
-def test_report_rebuilds_the_table_from_mlflow_alone(components, tmp_path):
+def test_report_rebuilds_the_table_from_mlflow_alone(components, tmp_path, capsys):
     summary, uri, _ = components
-    out = subprocess.run([sys.executable, "-m", "occprophet.cli", "report", "--sweep-run",
-                          summary["parent_run_id"], "--mlflow-uri", uri, "--out", str(tmp_path)],
-                         capture_output=True, text=True, timeout=120, cwd=tmp_path)
-    assert out.returncode == 0, out.stderr
+    capsys.readouterr()
+    assert main(["report", "--sweep-run", summary["parent_run_id"], "--mlflow-uri", uri,
+                 "--out", str(tmp_path)]) == 0, capsys.readouterr().err
     logged = MlflowClient(uri).download_artifacts(summary["parent_run_id"], "table/table.csv",
                                                   str(tmp_path / "dl"))
     assert (tmp_path / "table.csv").read_text() == Path(logged).read_text()
-    assert "| w/o All | 1/1 |" in out.stdout
+    assert "| w/o All | 1/1 |" in capsys.readouterr().out
 
 
 def _children(uri, parent_run_id):
@@ -244,7 +244,7 @@ def _children(uri, parent_run_id):
 
 
 @pytest.mark.slow
-def test_interrupted_sweep_resumes_without_rerunning_finished_trials(cluster, tmp_path):
+def test_interrupted_sweep_resumes_without_rerunning_finished_trials(cluster, tmp_path, capsys):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     args = [sys.executable, "-m", "occprophet.cli", "sweep", str(SPACES / "components.yaml"),
             "--preset", "cpu-smoke", "--only", "full", "no-all", "--address", cluster,
@@ -288,9 +288,9 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(cluster, tm
     assert kids[cut].info.status == "FINISHED" and int(kids[cut].data.tags[STARTS_TAG]) >= 2
     assert MlflowClient(uri).get_run(parent_id).info.status == "FINISHED"
     assert f"| {'OccProphet' if done == 'full' else 'w/o All'} | 1/1 |" in again.stdout
-    # without --resume the same command refuses to start over the existing sweep
-    fresh = subprocess.run(args, capture_output=True, text=True, cwd=tmp_path, env=env, timeout=120)
-    assert fresh.returncode == 2 and "pass --resume" in fresh.stderr
+    # without --resume the same command refuses to start over the existing sweep (in process)
+    capsys.readouterr()
+    assert main(args[3:]) == 2 and "pass --resume" in capsys.readouterr().err
 
 
 @pytest.mark.slow

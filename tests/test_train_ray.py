@@ -17,7 +17,8 @@ from occprophet.config import load_config
 from occprophet.train.failures import PermanentTrainingError
 from occprophet.train.driver import RunSpec, run_training, start_local_ray, worker_env
 
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-b")]  # see pyproject: one Ray cluster per group
+# one xdist group per Ray module: its tests share one cluster, on one worker (README)
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-train")]
 
 OVERRIDES = {"data.train_sequences": 12, "data.val_sequences": 2, "train.max_steps": 6,
              "train.val_every": 2, "train.log_every": 2, "train.warmup_iters": 2}
@@ -162,26 +163,31 @@ def test_stopped_run_resumes_with_same_name(reference, store, cluster, tmp_path)
     assert final[SCORE] == pytest.approx(reference["metrics"][SCORE], rel=1e-5)
 
 
-def _evaluate(*args):
-    done = subprocess.run([sys.executable, "-m", "occprophet.cli", "evaluate", *args, "--json"],
-                          capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-2000:]
+def _evaluate(capsys, *args):
+    """``occprophet evaluate ... --json`` in this process (a subprocess costs seconds of imports;
+    evaluation starts no Ray, so the module's cluster does not matter)."""
     import json
-    return json.loads(done.stdout)
+
+    from occprophet.cli import main
+    capsys.readouterr()
+    assert main(["evaluate", *args, "--json"]) == 0, capsys.readouterr().err[-2000:]
+    return json.loads(capsys.readouterr().out)
 
 
-def test_evaluate_checkpoint_and_mlflow_run(reference, store):
+def test_evaluate_checkpoint_and_mlflow_run(reference, store, capsys):
     _, uri = store
-    from_checkpoint = _evaluate("--checkpoint", reference["latest_checkpoint"])
+    from_checkpoint = _evaluate(capsys, "--checkpoint", reference["latest_checkpoint"])
     assert from_checkpoint["source"] == "model" and from_checkpoint["sequences"] == 2
     # the last checkpoint was validated on the same 2 val sequences during training
     history = MlflowClient(uri).get_metric_history(reference["mlflow_run_id"], SCORE)
     last = max(history, key=lambda m: m.step)
     assert from_checkpoint["metrics"]["iou_f_pooled/gmo"] == pytest.approx(last.value, rel=1e-5)
-    from_run = _evaluate("--run-id", reference["mlflow_run_id"], "--mlflow-uri", uri, "--log-mlflow")
+    from_run = _evaluate(capsys, "--run-id", reference["mlflow_run_id"], "--mlflow-uri", uri,
+                         "--log-mlflow")
     assert set(from_run["metrics"]) == set(from_checkpoint["metrics"])
     logged = MlflowClient(uri).get_run(reference["mlflow_run_id"]).data.metrics
     assert "eval/val/iou_f_pooled/gmo" in logged
+    # the real entry point, once: a bad path is one line on stderr and exit 2
     bad = subprocess.run([sys.executable, "-m", "occprophet.cli", "evaluate", "--checkpoint",
                           str(Path(reference["storage"]) / "nope")], capture_output=True, text=True)
     assert bad.returncode == 2 and "does not exist" in bad.stderr

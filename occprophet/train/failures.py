@@ -11,7 +11,7 @@ from __future__ import annotations
 from ray.train import ControllerError, UserCallback
 
 from ..tracking import ConfigMismatchError, first_line
-from .steps import CheckpointError
+from .errors import CheckpointError
 
 #: errors raised the same way on every attempt: missing data (``FileNotFoundError``), bad data,
 #: labels or config values (``ValueError``: Cam4DOcc data errors, config and pydantic validation

@@ -29,16 +29,13 @@ from ..data.sampler import ShardedEpochSampler
 from ..metric_keys import SCORE_METRIC  # noqa: F401 - its old home: callers import it here
 from ..metrics import OccupancyMetric
 from ..model import build_model
+from .errors import CheckpointError
 from .optim import build_optimizer, build_scheduler, class_weight_at
 
 CHECKPOINT_FORMAT = 1
 STATE_FILE, WEIGHTS_FILE, META_FILE = "state.pt", "weights.pt", "meta.json"
 #: config groups a checkpoint's weights depend on; the rest (lr, steps, data size...) may change
 _ARCHITECTURE_GROUPS = ("grid", "cameras", "model")
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint that cannot be used: unreadable, or made by an incompatible configuration."""
 
 
 def architecture_fingerprint(cfg: Config) -> dict[str, Any]:
