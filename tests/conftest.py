@@ -10,6 +10,16 @@ SLOWEST_FIRST = ["test_sweep.py", "test_train_ray.py", "test_learning.py", "test
                  "test_jobs.py", "test_mlflow_server.py", "test_profiling.py", "test_prepare.py"]
 
 
+def pytest_configure(config):
+    """Tests never read or write the user's profile cache (``~/.cache/occprophet``): a test that
+    fakes ``profile`` would otherwise leave its fake there for the next real run.  Set here, so
+    the Ray clusters and CLI subprocesses the tests start inherit it."""
+    import os
+    import tempfile
+
+    os.environ["OCCPROPHET_CACHE_DIR"] = tempfile.mkdtemp(prefix="occprophet-test-cache-")
+
+
 def pytest_collection_modifyitems(items):
     rank = {name: i for i, name in enumerate(SLOWEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept

@@ -210,6 +210,7 @@ def test_demo_after_training_writes_summary_and_curve(checkpoint, tmp_path, monk
     for step, value in ((10, 1.5), (21, 2.5)):
         client.log_metric(run_id, SCORE_METRIC, value, step=step)
     monkeypatch.setattr(profiling, "profile", lambda cfg: {"params_m": 1.0, "macs_g": 1.0})
+    monkeypatch.setenv("OCCPROPHET_CACHE_DIR", str(tmp_path / "cache"))  # the fake stays here
     trained = []
 
     def fake_training(cfg, spec):
