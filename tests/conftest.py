@@ -12,12 +12,14 @@ SLOWEST_FIRST = ["test_sweep.py", "test_train_ray.py", "test_learning.py", "test
 
 def pytest_configure(config):
     """Tests never read or write the user's profile cache (``~/.cache/occprophet``): a test that
-    fakes ``profile`` would otherwise leave its fake there for the next real run.  Set here, so
-    the Ray clusters and CLI subprocesses the tests start inherit it."""
+    fakes ``profile`` would otherwise leave its fake there for the next real run.  Set in the
+    xdist controller (or a plain run) before the workers start, so the workers share one cache,
+    and the Ray clusters and CLI subprocesses the tests start inherit it."""
     import os
     import tempfile
 
-    os.environ["OCCPROPHET_CACHE_DIR"] = tempfile.mkdtemp(prefix="occprophet-test-cache-")
+    if "PYTEST_XDIST_WORKER" not in os.environ:
+        os.environ["OCCPROPHET_CACHE_DIR"] = tempfile.mkdtemp(prefix="occprophet-test-cache-")
 
 
 def pytest_collection_modifyitems(items):

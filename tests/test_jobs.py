@@ -3,7 +3,6 @@ of jobs/train.py and jobs/sweep.py, and cleanup of exactly the processes this mo
 
 import os
 import secrets
-import socket
 import subprocess
 import sys
 import time
@@ -11,6 +10,7 @@ from pathlib import Path
 
 import pytest
 from mlflow import MlflowClient
+from ports import allocate_ports
 from process_groups import stop_group
 
 # one xdist group per Ray module: its tests share one cluster, on one worker (README)
@@ -19,24 +19,13 @@ REPO = Path(__file__).resolve().parents[1]
 RAY = str(Path(sys.executable).parent / "ray")
 
 
-def _free_ports(n: int) -> list[int]:
-    """``n`` distinct free ports, all held until all are chosen."""
-    socks = [socket.socket() for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
-
-
 @pytest.fixture(scope="module")
 def head(tmp_path_factory):
     tmp_path = tmp_path_factory.mktemp("head")
     env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(16),
            "RAY_USAGE_STATS_ENABLED": "0",
            "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "0"}  # SIGTERM at teardown: stop, not drain 30 s
-    port, dashboard, agent, agent_grpc, runtime_env, metrics = _free_ports(6)
+    port, dashboard, agent, agent_grpc, runtime_env, metrics = allocate_ports(6)
     log = open(tmp_path / "head.log", "w")
     # every port our own: the agent's default HTTP port (52365) may belong to another cluster
     # on this machine, and an agent that cannot bind it stays up without its job service, so

@@ -6,7 +6,6 @@ group on the two surviving nodes, resuming from the checkpoint to the final step
 
 import json
 import os
-import random
 import secrets
 import shutil
 import signal
@@ -19,6 +18,7 @@ from pathlib import Path
 
 import pytest
 from mlflow import MlflowClient
+from ports import allocate_ports
 from process_groups import stop_group
 
 # one xdist group per Ray module: its tests share one cluster, on one worker (README)
@@ -56,23 +56,6 @@ for line in sys.stdin:
 """
 
 
-def _allocate_ports(count: int) -> list[int]:
-    """Free ports from a random block of 20000-32767: below the kernel's ephemeral range (so no
-    OS-assigned port takes one later) and clear of Ray's defaults (6379, 8265, 10001-19999,
-    52365) that other clusters on this machine use."""
-    ports, port = [], random.randrange(20000, 32768 - 2 * count)
-    while len(ports) < count:
-        assert port < 32768, "no free ports below 32768"
-        with socket.socket() as s:
-            try:
-                s.bind(("", port))  # all addresses: Ray binds some ports on 0.0.0.0
-                ports.append(port)
-            except OSError:
-                pass
-        port += 1
-    return ports
-
-
 def _short_dir(base: Path, name: str) -> Path:
     """A Ray --temp-dir: under the pytest tmp dir unless that is too long for the Unix socket
     paths Ray puts in it (107 bytes including session_<date>_<pid>/sockets/plasma_store)."""
@@ -98,7 +81,7 @@ class Cluster:
         self.env.pop("RAY_AUTH_TOKEN_PATH", None)
         # all at once, so no two nodes get the same port while the first has not bound it yet
         # (with spares for restarted node starts)
-        self.ports = iter(_allocate_ports(9 + WORKER_PORTS_PER_NODE + (6 + WORKER_PORTS_PER_NODE)
+        self.ports = iter(allocate_ports(9 + WORKER_PORTS_PER_NODE + (6 + WORKER_PORTS_PER_NODE)
                                           * len(WORKER_NODES) * NODE_START_ATTEMPTS))
         self.procs: dict[str, subprocess.Popen] = {}
         self.cleanup_dirs: list[Path] = []
