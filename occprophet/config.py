@@ -25,7 +25,7 @@ WarpMode = Literal["bilinear", "nearest", "off"]
 Task = Literal["inflated-gmo", "fine-gmo", "inflated-gmo+fine-gso", "fine-gmo+fine-gso"]
 Precision = Literal["fp32", "bf16", "fp16"]
 #: model stages ``train.activation_checkpointing`` can recompute in the backward pass
-CheckpointStage = Literal["image_encoder", "observer", "forecaster", "refiner"]
+CheckpointStage = Literal["image_encoder", "lift", "observer", "forecaster", "refiner", "heads"]
 CHECKPOINT_STAGES: tuple[str, ...] = get_args(CheckpointStage)
 
 #: classes (free included) each Cam4DOcc task predicts

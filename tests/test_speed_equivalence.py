@@ -293,6 +293,29 @@ def test_activation_checkpointing_config_reaches_the_stages():
     assert model.voxel_net.occupancy_branch.checkpoint_stages == {"observer", "refiner"}
     assert model.voxel_net.flow_branch.checkpoint_stages == {"observer", "refiner"}
     everything = load_config("cpu-smoke", ["train.activation_checkpointing=true"])
-    assert everything.train.checkpoint_stages == {"image_encoder", "observer", "forecaster",
-                                                  "refiner"}
+    assert everything.train.checkpoint_stages == {"image_encoder", "lift", "observer", "forecaster",
+                                                  "refiner", "heads"}
     assert load_config("cpu-smoke").train.checkpoint_stages == frozenset()
+
+
+def test_whole_model_with_every_stage_recomputed_trains_the_same():
+    """Every stage checkpointed (image trunk per block, depth net and splats, branches, heads):
+    the same loss, gradients and BatchNorm statistics as the plain model, so the recompute
+    option that fits paper size in 12 GB changes nothing but memory."""
+    from occprophet.data.batch import random_batch
+
+    results = []
+    for stages in ("false", "true"):
+        cfg = load_config("cpu-smoke", [f"train.activation_checkpointing={stages}",
+                                        "loss.depth_weight=1.0"])
+        torch.manual_seed(0)
+        model = build_model(cfg).train()
+        batch = random_batch(cfg, 1, seed=3)
+        losses = model.loss(model(batch), batch)
+        losses["loss"].backward()
+        results.append([losses["loss"].detach(), losses["loss_depth"].detach(),
+                        *[p.grad for p in model.parameters() if p.requires_grad],
+                        *model.buffers()])
+    assert len(results[0]) == len(results[1])
+    for plain, recomputed in zip(*results):
+        torch.testing.assert_close(recomputed, plain, rtol=1e-6, atol=1e-7)

@@ -16,7 +16,7 @@ import torchvision
 from torch import nn
 from torchvision.models.resnet import BasicBlock
 
-from .layers import DeformableConv2d
+from .layers import DeformableConv2d, run_checkpointed
 
 _RESNETS = {
     "r18": torchvision.models.resnet18,
@@ -104,6 +104,8 @@ class ResNetTrunk(nn.Module):
                     stage[index] = DeformableContextBasicBlock(block)
         kind = "bottleneck" if backbone == "r50" else "basic"
         self.level_channels = list(_LEVEL_CHANNELS[kind])
+        #: recompute each residual block in the backward pass (``activation_checkpointing``)
+        self.checkpoint_blocks = False
         for param in [*self.conv1.parameters(), *self.bn1.parameters()]:
             param.requires_grad_(False)
 
@@ -115,11 +117,18 @@ class ResNetTrunk(nn.Module):
 
     def forward(self, images: torch.Tensor) -> list[torch.Tensor]:
         x = self.maxpool(self.relu(self.bn1(self.conv1(images))))  # (B', 64, H/4, W/4)
-        c2 = self.layer1(x)  # (B', C2, H/4, W/4)
-        c3 = self.layer2(c2)  # (B', C3, H/8, W/8)
-        c4 = self.layer3(c3)  # (B', C4, H/16, W/16)
-        c5 = self.layer4(c4)  # (B', C5, H/32, W/32)
+        c2 = self._stage(self.layer1, x)  # (B', C2, H/4, W/4)
+        c3 = self._stage(self.layer2, c2)  # (B', C3, H/8, W/8)
+        c4 = self._stage(self.layer3, c3)  # (B', C4, H/16, W/16)
+        c5 = self._stage(self.layer4, c4)  # (B', C5, H/32, W/32)
         return [c2, c3, c4, c5]
+
+    def _stage(self, layer: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+        # one residual block per recompute: the backward rebuilds one block's activations at a
+        # time (a whole paper-size trunk at once would need ~8 GB); the frozen stem keeps nothing
+        for block in layer:
+            x = run_checkpointed(block, x, enabled=self.checkpoint_blocks)
+        return x
 
     def load_torchvision_weights(self, path: str) -> None:
         """Load a local torchvision ResNet state dict, tolerating only the expected key gaps."""

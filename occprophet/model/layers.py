@@ -122,6 +122,16 @@ def run_checkpointed(module: nn.Module, *inputs: torch.Tensor, enabled: bool = T
     return checkpoint(_FirstCallUpdatesStats(module), *inputs, use_reentrant=False)
 
 
+def checkpoint_call(fn, *inputs: torch.Tensor, enabled: bool = True) -> torch.Tensor:
+    """``fn(*inputs)`` for a function without BatchNorm (nothing to restore), recomputed in the
+    backward pass when ``enabled`` and autograd is recording (not on the meta device)."""
+    if not (enabled and torch.is_grad_enabled() and inputs[0].device.type != "meta"):
+        return fn(*inputs)
+    from torch.utils.checkpoint import checkpoint
+
+    return checkpoint(fn, *inputs, use_reentrant=False)
+
+
 class _FirstCallUpdatesStats:
     """Calls ``module``; from the second call on (the backward's recompute) every BatchNorm's
     running buffers are put back as they were, so the batch updates them only once."""

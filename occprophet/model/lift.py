@@ -15,9 +15,8 @@ import torch.nn.functional as F
 from torch import nn
 from torchvision.models.resnet import BasicBlock
 
-
 from occprophet.geometry import frustum_points
-from occprophet.model.layers import ConvNormAct, DeformableConv2d
+from occprophet.model.layers import ConvNormAct, DeformableConv2d, checkpoint_call, run_checkpointed
 
 __all__ = ["CAMERA_PARAM_DIMS", "DepthNet", "LiftSplat", "camera_params", "frustum_points", "voxel_pool"]
 
@@ -185,6 +184,18 @@ class LiftSplat(nn.Module):
         self.voxel_size = tuple(float(v) for v in voxel_size)
         self.grid_shape = tuple(int(n) for n in grid_shape)
         self.out_channels = context_channels
+        #: recompute the depth net and each frame's splat in the backward pass
+        self.checkpoint = False
+
+    def _splat(self, depth: torch.Tensor, context: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+        """One frame: depth (N, D, h, w) x context (N, h, w, Cc) summed into (1, Cc, X, Y, Z).
+
+        The (N, D, h, w, Cc) outer product is the largest tensor of the lift (~240 MB per frame
+        at paper size); it is built one frame at a time and, with checkpointing, not kept for
+        the backward pass (``index_add_``'s backward would keep it)."""
+        frustum_feats = depth[..., None] * context[:, None]  # (N, D, h, w, Cc)
+        return voxel_pool(points, frustum_feats.reshape(1, -1, self.out_channels),
+                          self.grid_lower, self.voxel_size, self.grid_shape)
 
     def forward(
         self, feats: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor, img_aug: torch.Tensor,
@@ -201,7 +212,8 @@ class LiftSplat(nn.Module):
             raise ValueError(f"feature map {feat_h}x{feat_w} does not match image {self.image_size} "
                              f"at stride {self.image_size[0] // self.feat_size[0]} (expected {self.feat_size})")
         camera = camera_params(intrinsics, img_aug, cam_to_ego).reshape(batch * frames * cams, -1)
-        depth_logits, context = self.depth_net(feats.flatten(0, 2), camera.to(feats.dtype))
+        depth_logits, context = run_checkpointed(self.depth_net, feats.flatten(0, 2),
+                                                 camera.to(feats.dtype), enabled=self.checkpoint)
         depth = depth_logits.softmax(dim=1)  # (B*T*N, D, h, w)
         bins = depth.shape[1]
         depth = depth.reshape(batch * frames, cams, bins, feat_h, feat_w)
@@ -213,14 +225,9 @@ class LiftSplat(nn.Module):
 
         # one frame at a time: the (N, D, h, w, Cc) outer product is the largest tensor of the lift
         # (~240 MB per frame at paper size) and only one of them is alive at once
-        volumes = []
-        for frame in range(batch * frames):
-            frustum_feats = depth[frame, :, :, :, :, None] * context[frame, :, None]  # (N, D, h, w, Cc)
-            volumes.append(voxel_pool(
-                points[frame], frustum_feats.reshape(1, -1, self.out_channels),
-                self.grid_lower, self.voxel_size, self.grid_shape,
-            ))  # (1, Cc, X, Y, Z)
-            del frustum_feats  # free it before the next frame's product is built
+        volumes = [checkpoint_call(self._splat, depth[frame], context[frame], points[frame],
+                                   enabled=self.checkpoint)
+                   for frame in range(batch * frames)]  # B*T x (1, Cc, X, Y, Z)
         voxels = torch.cat(volumes, dim=0)  # (B*T, Cc, X, Y, Z)
         voxels = voxels.reshape(batch, frames, self.out_channels, *self.grid_shape)
         if return_depth:

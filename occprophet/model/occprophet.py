@@ -51,12 +51,16 @@ class DualBranchPredictor(nn.Module):
                                   checkpoint_stages=checkpoint_stages)
 
         self.occupancy_branch, self.flow_branch = branch(), branch()
+        self.checkpoint_stages = frozenset(checkpoint_stages)
         self.occupancy_head = OccupancyHead(m.voxel_channels, m.num_classes)
         self.flow_head = FlowHead(m.voxel_channels)
 
     def forward(self, motion: torch.Tensor) -> dict[str, torch.Tensor]:
-        occ = self.occupancy_head(self.occupancy_branch(motion))  # (B, T', K, X, Y, Z)
-        flow = self.flow_head(self.flow_branch(motion))            # (B, T', 3, X, Y, Z)
+        heads = "heads" in self.checkpoint_stages
+        occ = run_checkpointed(self.occupancy_head, self.occupancy_branch(motion),
+                               enabled=heads)                      # (B, T', K, X, Y, Z)
+        flow = run_checkpointed(self.flow_head, self.flow_branch(motion),
+                                enabled=heads)                     # (B, T', 3, X, Y, Z)
         return {"occupancy": occ, "flow": flow}
 
 
@@ -91,6 +95,8 @@ class OccupancyForecaster(nn.Module):
         motion_channels = m.lift_channels + POSE_CHANNELS
         #: ``train.activation_checkpointing``: stages recomputed in the backward pass
         self.checkpoint_stages = cfg.train.checkpoint_stages
+        self.image_encoder.trunk.checkpoint_blocks = "image_encoder" in self.checkpoint_stages
+        self.lift.checkpoint = "lift" in self.checkpoint_stages
         if m.architecture == "occprophet":
             self.voxel_net = DualBranchPredictor(m, motion_channels, g.feature_shape,
                                                  self.checkpoint_stages)
@@ -107,8 +113,7 @@ class OccupancyForecaster(nn.Module):
         geometry = [batch[k][:, :t] for k in ("intrinsics", "cam_to_ego", "img_aug")]
 
         with self._image_autocast(images):
-            feats = run_checkpointed(self.image_encoder, images.flatten(0, 2),  # (BTN, Cf, h, w)
-                                     enabled="image_encoder" in self.checkpoint_stages)
+            feats = self.image_encoder(images.flatten(0, 2))            # (BTN, Cf, h, w)
             feats = feats.unflatten(0, (b, t, n))                       # (B, T, N, Cf, h, w)
             lifted = self.lift(feats, *geometry, return_depth=self.loss_weights.depth > 0)
         voxels, depth = lifted if isinstance(lifted, tuple) else (lifted, None)
