@@ -12,7 +12,6 @@ import os
 import re
 import secrets
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -21,6 +20,7 @@ from pathlib import Path
 
 import pytest
 from mlflow import MlflowClient
+from ports import allocate_ports
 from process_groups import stop_group
 
 from occprophet.cli import main
@@ -37,9 +37,7 @@ TINY = ["--preset", "cpu-smoke", "--set", "data.train_sequences=4", "--set", "da
 
 
 def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return allocate_ports(1)[0]
 
 
 def _pg_bin() -> Path | None:
