@@ -130,8 +130,9 @@ class E4A(nn.Module):
     ``exact_rewrites`` (default on) skips work whose result is known without doing it: the
     input projection is not run over the all-zero padding beyond its receptive field (it is 0
     there: bias-free conv), and each decoder level upsamples and convolves TAF's two factors
-    (plane + line) instead of their broadcast volume (:func:`upsample_conv_factored`).  The
-    function is the same, only float rounding differs.  Off, and always on the ``meta`` device
+    (plane + line) instead of their broadcast volume (:func:`upsample_conv_factored`), and the
+    first down-sampling conv of a zero-padded input keeps the unpadded one for its backward
+    (:class:`_ConvOfZeroPadded`).  The function is the same, only float rounding differs.  Off, and always on the ``meta`` device
     (where ``profiling`` counts FLOPs), the literal formulation runs, so the counted MACs stay
     the architecture's (the figure the paper reports), not the smaller executed ones.
     """
@@ -173,12 +174,16 @@ class E4A(nn.Module):
         rewrite = self.exact_rewrites and x.device.type != "meta"
         size = x.shape[-3:]
         pad = [padded_size(s, self.divisor) - s for s in size]
+        unpadded = x
         x = self._padded_in_proj(x, pad, rewrite)                    # (BT, C, Xp, Yp, Zp)
 
         skips = []
-        for down in self.encoder:
+        for level, down in enumerate(self.encoder):
             skips.append(x)
-            x = down(x)                                              # (BT, 2C', X'/2, ...)
+            if level == 0 and rewrite and isinstance(self.in_proj, nn.Identity) and any(pad):
+                x = _down_keeping_unpadded(down, x, unpadded)  # same; keeps less
+            else:
+                x = down(x)                                          # (BT, 2C', X'/2, ...)
 
         for fusion, up, skip in zip(self.fusions, self.decoder, reversed(skips)):
             u = x.view(b, t, *x.shape[1:])                           # (B, T, E_i, X', Y', Z')
@@ -221,6 +226,44 @@ class E4A(nn.Module):
         for layer in list(block)[1:]:                                # norm, act
             x = layer(x)
         return x
+
+
+class _ConvOfZeroPadded(torch.autograd.Function):
+    """``conv(padded)`` where ``padded`` is ``unpadded`` zero-padded at the high end: the same
+    output and gradients, but the backward keeps ``unpadded`` and pads it again instead of
+    keeping ``padded`` (at the paper grid the Refiner's Z 10 -> 16 padding makes that 302 MB
+    instead of 189 MB, alive from the forward to the end of the backward)."""
+
+    @staticmethod
+    def forward(ctx, padded, unpadded, weight, conv: nn.Conv3d):
+        ctx.save_for_backward(unpadded, weight)
+        ctx.conv, ctx.pad_shape = conv, padded.shape
+        return F.conv3d(padded, weight, None, conv.stride, conv.padding, conv.dilation, conv.groups)
+
+    @staticmethod
+    def backward(ctx, grad):
+        unpadded, weight = ctx.saved_tensors
+        conv, shape = ctx.conv, ctx.pad_shape
+        padded = F.pad(unpadded, [p for s, n in zip(reversed(shape[2:]), reversed(unpadded.shape[2:]))
+                                  for p in (0, s - n)])
+        grad_input, grad_weight, _ = torch.ops.aten.convolution_backward(
+            grad, padded, weight, None, conv.stride, conv.padding, conv.dilation, False,
+            [0, 0, 0], conv.groups, [ctx.needs_input_grad[0], ctx.needs_input_grad[2], False])
+        return grad_input, None, grad_weight, None
+
+
+def _down_keeping_unpadded(down: nn.Module, padded: torch.Tensor,
+                           unpadded: torch.Tensor) -> torch.Tensor:
+    """``down(padded)`` for the first encoder level (a bias-free ConvNormAct) when its input is
+    the zero-padded E4A input itself (identity in-projection); see :class:`_ConvOfZeroPadded`.
+    The gradient reaches ``unpadded`` through the padding op and the skip, as before."""
+    conv, *norm_act = down
+    if not isinstance(conv, nn.Conv3d) or conv.bias is not None or conv.padding_mode != "zeros":
+        return down(padded)
+    x = _ConvOfZeroPadded.apply(padded, unpadded.detach(), conv.weight, conv)
+    for layer in norm_act:
+        x = layer(x)
+    return x
 
 
 def make_e4a_factory(embed_dims: int = 32, downsample_layers: int = 3,
