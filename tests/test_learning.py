@@ -1,8 +1,8 @@
 """The learnability ladder: real training on the synthetic world, scored with the benchmark metric.
 
 1. *memorise*: two fixed training sequences, trained for 280 steps (the loss falls > 10x), must be
-   reproduced on those same sequences: IoU_c >= 80 and ~IoU_f >= 60 (measured 88.8 / 86.5; 83.0 /
-   83.4 after 240 steps).  The class weight anneals 20 -> 3 (``loss.class_weight_final``): with
+   reproduced on those same sequences: IoU_c >= 80 and ~IoU_f >= 60 (measured 83.8 / 80.9 on the
+   current code; 88.8 / 86.5 on an earlier one).  The class weight anneals 20 -> 3 (``loss.class_weight_final``): with
    the weight kept at 20 a 240-step run stops at 61 / 65,
    because "occupied" then wins wherever p > 1/21 and every boundary voxel is painted.  Before
    the GroupNorm and schedule fixes this run scored ~2.  If it fails, something on the training
