@@ -132,9 +132,10 @@ class E4A(nn.Module):
     there: bias-free conv), and each decoder level upsamples and convolves TAF's two factors
     (plane + line) instead of their broadcast volume (:func:`upsample_conv_factored`), and the
     first down-sampling conv of a zero-padded input keeps the unpadded one for its backward
-    (:class:`_ConvOfZeroPadded`).  The function is the same, only float rounding differs.  Off, and always on the ``meta`` device
-    (where ``profiling`` counts FLOPs), the literal formulation runs, so the counted MACs stay
-    the architecture's (the figure the paper reports), not the smaller executed ones.
+    (:class:`_ConvOfZeroPadded`).  The function is the same, only float rounding differs.  Off,
+    and always on the ``meta`` device (where ``profiling`` counts FLOPs), the literal
+    formulation runs, so the counted MACs stay the architecture's (the figure the paper
+    reports), not the smaller executed ones.
     """
 
     #: class default, so modules unpickled from older checkpoints get the fast path too

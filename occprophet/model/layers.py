@@ -114,17 +114,15 @@ def run_checkpointed(module: nn.Module, *inputs: torch.Tensor, enabled: bool = T
     restores them after the recompute, so with checkpointing on the running statistics, like
     the outputs and gradients, equal those of the plain call.
     """
-    if not (enabled and torch.is_grad_enabled() and module.training
-            and inputs[0].device.type != "meta"):
+    if not (enabled and module.training):
         return module(*inputs)
-    from torch.utils.checkpoint import checkpoint
-
-    return checkpoint(_FirstCallUpdatesStats(module), *inputs, use_reentrant=False)
+    return checkpoint_call(_FirstCallUpdatesStats(module), *inputs, enabled=enabled)
 
 
 def checkpoint_call(fn, *inputs: torch.Tensor, enabled: bool = True) -> torch.Tensor:
-    """``fn(*inputs)`` for a function without BatchNorm (nothing to restore), recomputed in the
-    backward pass when ``enabled`` and autograd is recording (not on the meta device)."""
+    """``fn(*inputs)`` recomputed in the backward pass (non-reentrant checkpoint) when
+    ``enabled`` and autograd is recording, not on the meta device; a plain call otherwise.  For
+    a function without BatchNorm (nothing to restore); modules go through :func:`run_checkpointed`."""
     if not (enabled and torch.is_grad_enabled() and inputs[0].device.type != "meta"):
         return fn(*inputs)
     from torch.utils.checkpoint import checkpoint

@@ -223,8 +223,7 @@ class LiftSplat(nn.Module):
             intrinsics, cam_to_ego, img_aug, self.image_size, (feat_h, feat_w), self.depth_values,
         ).reshape(batch * frames, 1, cams * bins * feat_h * feat_w, 3)  # (B*T, 1, N*D*h*w, 3)
 
-        # one frame at a time: the (N, D, h, w, Cc) outer product is the largest tensor of the lift
-        # (~240 MB per frame at paper size) and only one of them is alive at once
+        # one frame at a time, so only one frame's outer product is alive at once (``_splat``)
         volumes = [checkpoint_call(self._splat, depth[frame], context[frame], points[frame],
                                    enabled=self.checkpoint)
                    for frame in range(batch * frames)]  # B*T x (1, Cc, X, Y, Z)
