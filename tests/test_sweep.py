@@ -27,6 +27,8 @@ REPO = Path(__file__).resolve().parents[1]
 SPACES = REPO / "tune_spaces"
 # one xdist group per Ray module: its tests share one cluster, on one worker (README)
 pytestmark = pytest.mark.xdist_group("ray-sweep")
+#: the component rows the real sweep below trains (the other two only differ in their sets)
+SWEPT = ("full", "no-observer", "no-all")
 SHRINK = ["data.train_sequences=8", "data.val_sequences=2", "train.max_steps=2",
           "train.val_every=2", "train.log_every=2", "train.warmup_iters=1", "train.figures=false"]
 
@@ -181,20 +183,23 @@ def cluster():
 
 @pytest.fixture(scope="module")
 def components(cluster, tmp_path_factory):
-    """components.yaml shrunk to cpu-smoke: 5 trials, 1 worker (1 CPU + 1 mock GPU) each."""
+    """components.yaml shrunk to cpu-smoke, 3 of its 5 rows (the full model, one ablation, the
+    reference-most ablation: every variant's config is composed above and trained in
+    test_model.py; each real trial here costs ~40 core-s of Ray start-up), 1 worker (1 CPU + 1
+    mock GPU) each: on 2 mock GPUs, two rounds of trials instead of three."""
     root = tmp_path_factory.mktemp("sweep")
     uri = f"sqlite:///{root / 'mlflow.db'}"
     plan = SweepPlan(spec=load_spec(SPACES / "components.yaml"), source=str(SPACES / "components.yaml"),
-                     preset="cpu-smoke", overrides=SHRINK)
+                     preset="cpu-smoke", overrides=SHRINK, only=list(SWEPT))
     settings = SweepSettings(storage=str(root / "sweeps"), tracking_uri=uri, workers=1,
                              cpus_per_worker=1, mock_gpu=True, max_failures=0, system_metrics=False)
     return run_sweep(plan, settings), uri, root
 
 
 @pytest.mark.slow
-def test_component_sweep_logs_five_children_under_one_parent_and_the_table(components):
+def test_component_sweep_logs_a_child_per_trial_under_one_parent_and_the_table(components):
     summary, uri, _ = components
-    assert summary["status"] == "FINISHED" and summary["errors"] == [] and summary["trials"] == 5
+    assert summary["status"] == "FINISHED" and summary["errors"] == [] and summary["trials"] == 3
     client = MlflowClient(uri)
     parent = client.get_run(summary["parent_run_id"])
     assert parent.info.status == "FINISHED" and parent.data.tags["occprophet.role"] == "sweep"
@@ -202,8 +207,9 @@ def test_component_sweep_logs_five_children_under_one_parent_and_the_table(compo
     children = client.search_runs([parent.info.experiment_id],
                                   f"tags.`{PARENT_TAG}` = '{parent.info.run_id}'")
     by_variant = {c.data.tags["occprophet.sweep_variant"]: c for c in children}
-    assert sorted(by_variant) == sorted(COMPONENT_VARIANTS) and len(children) == 5
-    for variant, sets in COMPONENT_VARIANTS.items():
+    assert sorted(by_variant) == sorted(SWEPT) and len(children) == 3
+    for variant in SWEPT:
+        sets = COMPONENT_VARIANTS[variant]
         child = by_variant[variant]
         assert child.info.status == "FINISHED"
         assert child.info.run_name == f"{summary['name']}-{variant}-s2"

@@ -27,3 +27,9 @@ variants:
   - name: no-depth
     label: recipe without depth supervision
     set: {loss.depth_weight: 0.0}
+  - name: flow-x10
+    label: recipe + flow weight x10 (0.5)
+    set: {loss.flow_weight: 0.5}
+  - name: flow-x40
+    label: recipe + flow weight x40 (2.0)
+    set: {loss.flow_weight: 2.0}
