@@ -227,6 +227,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         raise ValueError("evaluate needs --baseline NAME, --checkpoint PATH or --run-id ID")
     # refuse a baseline that cannot take a model before loading or downloading anything
     check_source(args.baseline, bool(args.checkpoint or args.run_id))
+    if args.frozen_past and (args.baseline or not (args.checkpoint or args.run_id)):
+        raise ValueError("--frozen-past scores a model: give --checkpoint or --run-id, no --baseline")
     if args.checkpoint or args.run_id:
         from .train.steps import load_model
 
@@ -238,7 +240,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     else:
         cfg = load_config(args.preset, args.overrides)
     result = evaluate(cfg, args.split, baseline=args.baseline, model=model, limit=args.limit,
-                      device=device, progress=log)
+                      device=device, progress=log, frozen_past=args.frozen_past)
     if args.log_mlflow and args.run_id:
         from .tracking import log_evaluation, resolve_tracking_uri
         log_evaluation(resolve_tracking_uri(args.mlflow_uri), args.run_id, args.split, result["metrics"])
@@ -359,6 +361,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "constant-velocity; static-world alone is oracle-static-world (the ground-truth "
                    "present copied forward), with --checkpoint / --run-id it copies the model's own "
                    "present (static-world-own-present; no other baseline takes a model)")
+    p.add_argument("--frozen-past", action="store_true", help="with a model: every observed frame "
+                   "replaced by the present (no motion visible); a forecaster that uses its history "
+                   "scores lower than without this flag")
     p.add_argument("--split", default="val", choices=["train", "val"], help="split to score")
     p.add_argument("--limit", type=int, default=None, help="first N sequences only")
     p.add_argument("--device", default=None, help="torch device (default: cpu)")

@@ -10,6 +10,9 @@ the model (if any) runs once per sequence, feeding one :class:`OccupancyMetric` 
 * ``model``: the model's own forecast;
 * ``static-world-own-present``: the model's present-slot prediction (output slot 1 = t) copied
   into every slot (``evaluate --checkpoint C --baseline static-world``);
+* ``model-frozen-past``: the model's forecast when every observed frame is the present one (no
+  motion visible, ``evaluate --checkpoint C --frozen-past``): a forecaster that uses its history
+  scores lower here than as ``model``;
 * ``all-free``, ``oracle-static-world``, ``constant-velocity`` (synthetic world only): the
   non-learned baselines of :mod:`occprophet.baselines`, which need no model.
 
@@ -35,7 +38,8 @@ from .metrics import PRESENT_SLOT, OccupancyMetric
 
 MODEL = "model"
 OWN_PRESENT = "static-world-own-present"
-MODEL_SOURCES = (MODEL, OWN_PRESENT)
+FROZEN_PAST = "model-frozen-past"
+MODEL_SOURCES = (MODEL, OWN_PRESENT, FROZEN_PAST)
 #: the baselines of the demo's comparison, in table order
 COMPARED_BASELINES = ("all-free", OWN_PRESENT, "oracle-static-world", "constant-velocity")
 #: summary key -> OccupancyMetric.compute() key (GMO, percent)
@@ -89,6 +93,7 @@ def score_sources(cfg: Config, sources: Sequence[str], split: str = "val", *, mo
                 target = batch["occupancy"]
                 if needs_model:
                     on_device = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in batch.items()}
+                if MODEL in metrics or OWN_PRESENT in metrics:
                     logits = model(on_device)["occupancy"]
                     if MODEL in metrics:
                         metrics[MODEL].update_logits(logits, on_device["occupancy"])
@@ -97,6 +102,10 @@ def score_sources(cfg: Config, sources: Sequence[str], split: str = "val", *, mo
                         present = predicted_labels(logits[0, PRESENT_SLOT:PRESENT_SLOT + 1],
                                                    target.shape[-3:])
                         metrics[OWN_PRESENT].update_labels(static_world(present, cfg), target)
+                    del logits
+                if FROZEN_PAST in metrics:
+                    logits = model(frozen_past(on_device, cfg.model.past_frames))["occupancy"]
+                    metrics[FROZEN_PAST].update_logits(logits, on_device["occupancy"])
                     del logits
                 for name in sources:
                     if name in MODEL_SOURCES:
@@ -111,6 +120,21 @@ def score_sources(cfg: Config, sources: Sequence[str], split: str = "val", *, mo
         if was_training:
             model.train()
     return count, metrics, early
+
+
+def frozen_past(batch: dict, past_frames: int) -> dict:
+    """A copy of ``batch`` whose observed frames all show the present: images, cameras (and the
+    optional depth) of frame T-1 in every observed slot, identity ego motion between them.  The
+    labels and future motions are untouched, so only what the model can see of motion changes."""
+    present = past_frames - 1
+    frozen = dict(batch)
+    for key in ("images", "intrinsics", "cam_to_ego", "img_aug", "depth"):
+        if key in batch:                                             # (B, T, ...)
+            frozen[key] = batch[key][:, present:present + 1].expand_as(batch[key]).clone()
+    ego_motion = batch["ego_motion"].clone()                         # (B, S, 4, 4)
+    ego_motion[:, :present] = torch.eye(4, dtype=ego_motion.dtype, device=ego_motion.device)
+    frozen["ego_motion"] = ego_motion
+    return frozen
 
 
 def check_source(baseline: str | None, with_model: bool) -> None:
@@ -131,16 +155,22 @@ def check_source(baseline: str | None, with_model: bool) -> None:
 
 def evaluate(cfg: Config, split: str = "val", *, baseline: str | None = None, model=None,
              limit: int | None = None, device: str | torch.device = "cpu",
-             progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+             progress: Callable[[str], None] | None = None,
+             frozen_past: bool = False) -> dict[str, Any]:
     """Metric JSON for ``baseline`` (a name in ``BASELINES``) or ``model`` over ``split``.
+
+    ``frozen_past`` (a model alone): score the model on inputs whose observed frames all show the
+    present (source ``model-frozen-past``).
 
     ``static-world`` copies the model's present-frame prediction (output slot 1) forward when a
     model is given ("static-world-on-own-present"), and the ground-truth present frame otherwise
     (the result's ``source`` says which).  Only ``static-world`` takes a model.
     """
     check_source(baseline, model is not None)
+    if frozen_past and (model is None or baseline is not None):
+        raise ValueError("frozen past scores a model alone: give a checkpoint or run id, no baseline")
     if model is not None:
-        source = MODEL if baseline is None else OWN_PRESENT
+        source = (FROZEN_PAST if frozen_past else MODEL) if baseline is None else OWN_PRESENT
     else:
         # without a model, the static world starts from the ground-truth present frame
         source = "oracle-static-world" if baseline == "static-world" else baseline
@@ -151,6 +181,8 @@ def evaluate(cfg: Config, split: str = "val", *, baseline: str | None = None, mo
         "sequences": count, "source": baseline if model is None else "model",
         "metrics": metrics[source].compute(),
     }
+    if frozen_past:
+        result["source"] = "model, every observed frame replaced by the present (frozen past)"
     if baseline is not None and model is not None:
         result["source"] = f"{baseline} (present from the model)"
     elif baseline == "static-world":

@@ -14,7 +14,8 @@ from occprophet.cli import build_parser, demo_schedule, main
 from occprophet.config import load_config
 from occprophet.data import build_dataset, collate
 from occprophet.evaluate import (COMPARED_BASELINES, compare_with_baselines, evaluate,
-                                 format_comparison, save_summary, score_sources, verdict)
+                                 format_comparison, frozen_past, save_summary, score_sources,
+                                 verdict)
 from occprophet.metrics import OccupancyMetric
 from occprophet.train.steps import TrainRunner, load_model, predicted_labels
 
@@ -70,6 +71,39 @@ def test_evaluate_cli_static_world_on_the_models_own_present(checkpoint, capsys)
     assert result["metrics"]["iou_f/gmo"] != pytest.approx(plain["iou_f/gmo"])
     # and not the ground-truth present (which scores IoU_c 100)
     assert result["metrics"]["iou_c/gmo"] < 99.0
+
+
+def test_frozen_past_shows_the_model_only_the_present(checkpoint, capsys, smoke):
+    """--frozen-past: every observed frame is the present one, ego still between them; labels and
+    future motion untouched; the CLI scores exactly the model on those inputs."""
+    t = smoke.model.past_frames
+    batch = collate([build_dataset(smoke, "val")[0]])
+    frozen = frozen_past(batch, t)
+    assert not torch.equal(batch["images"][:, 0], batch["images"][:, t - 1])  # the input untouched
+    for key in ("images", "intrinsics", "cam_to_ego", "img_aug"):
+        for k in range(t):
+            assert torch.equal(frozen[key][:, k], batch[key][:, t - 1]), (key, k)
+    assert torch.equal(frozen["ego_motion"][:, :t - 1], torch.eye(4).expand(1, t - 1, 4, 4))
+    assert torch.equal(frozen["ego_motion"][:, t - 1:], batch["ego_motion"][:, t - 1:])
+    for key in ("occupancy", "flow", "flow_valid"):
+        assert frozen[key] is batch[key]
+
+    rc = main(["evaluate", "--checkpoint", str(checkpoint), "--frozen-past", "--limit", "2",
+               "--json", "--preset", "cpu-smoke"])
+    out = capsys.readouterr()
+    assert rc == 0, out.err
+    result = json.loads(out.out)
+    assert "frozen past" in result["source"] and result["sequences"] == 2
+    model, cfg, _ = load_model(checkpoint)
+    by_hand = OccupancyMetric.from_config(cfg)
+    with torch.no_grad():
+        for index in range(2):
+            sample = collate([build_dataset(cfg, "val")[index]])
+            by_hand.update_logits(model(frozen_past(sample, t))["occupancy"], sample["occupancy"])
+    _same(result["metrics"], by_hand.compute())
+    assert result["metrics"] != evaluate(cfg, model=model, limit=2)["metrics"]  # the past mattered
+    assert main(["evaluate", "--baseline", "all-free", "--frozen-past", "--preset", "cpu-smoke"]) == 2
+    assert "--frozen-past scores a model" in capsys.readouterr().err
 
 
 def test_evaluate_refuses_other_baselines_with_a_model(checkpoint, capsys, smoke):
