@@ -226,9 +226,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.baseline is None and not (args.checkpoint or args.run_id):
         raise ValueError("evaluate needs --baseline NAME, --checkpoint PATH or --run-id ID")
     # refuse a baseline that cannot take a model before loading or downloading anything
-    check_source(args.baseline, bool(args.checkpoint or args.run_id))
-    if args.frozen_past and (args.baseline or not (args.checkpoint or args.run_id)):
-        raise ValueError("--frozen-past scores a model: give --checkpoint or --run-id, no --baseline")
+    check_source(args.baseline, bool(args.checkpoint or args.run_id), args.frozen_past)
     if args.checkpoint or args.run_id:
         from .train.steps import load_model
 

@@ -104,7 +104,7 @@ def score_sources(cfg: Config, sources: Sequence[str], split: str = "val", *, mo
                         metrics[OWN_PRESENT].update_labels(static_world(present, cfg), target)
                     del logits
                 if FROZEN_PAST in metrics:
-                    logits = model(frozen_past(on_device, cfg.model.past_frames))["occupancy"]
+                    logits = model(freeze_past(on_device, cfg.model.past_frames))["occupancy"]
                     metrics[FROZEN_PAST].update_logits(logits, on_device["occupancy"])
                     del logits
                 for name in sources:
@@ -122,7 +122,7 @@ def score_sources(cfg: Config, sources: Sequence[str], split: str = "val", *, mo
     return count, metrics, early
 
 
-def frozen_past(batch: dict, past_frames: int) -> dict:
+def freeze_past(batch: dict, past_frames: int) -> dict:
     """A copy of ``batch`` whose observed frames all show the present: images, cameras (and the
     optional depth) of frame T-1 in every observed slot, identity ego motion between them.  The
     labels and future motions are untouched, so only what the model can see of motion changes."""
@@ -137,16 +137,20 @@ def frozen_past(batch: dict, past_frames: int) -> dict:
     return frozen
 
 
-def check_source(baseline: str | None, with_model: bool) -> None:
+def check_source(baseline: str | None, with_model: bool, frozen_past: bool = False) -> None:
     """ValueError unless (baseline, model) is something :func:`evaluate` scores.
 
     A model alone, a baseline alone, or ``static-world`` with a model (its own present
-    prediction copied forward); any other baseline with a model is refused, naming it.
+    prediction copied forward); any other baseline with a model is refused, naming it, and
+    ``frozen_past`` takes a model alone.
     """
     if baseline is not None and baseline not in BASELINES:
         raise ValueError(f"unknown baseline {baseline!r}; available: {', '.join(sorted(BASELINES))}")
     if baseline is None and not with_model:
         raise ValueError("evaluate needs a baseline or a model")
+    if frozen_past and (baseline is not None or not with_model):
+        raise ValueError("--frozen-past scores a model alone: give a checkpoint or run id and no "
+                         "baseline")
     if baseline is not None and with_model and baseline != "static-world":
         raise ValueError(f"baseline {baseline!r} does not use a model; only 'static-world' takes one "
                          "(the model's own present prediction copied forward): evaluate "
@@ -166,9 +170,7 @@ def evaluate(cfg: Config, split: str = "val", *, baseline: str | None = None, mo
     model is given ("static-world-on-own-present"), and the ground-truth present frame otherwise
     (the result's ``source`` says which).  Only ``static-world`` takes a model.
     """
-    check_source(baseline, model is not None)
-    if frozen_past and (model is None or baseline is not None):
-        raise ValueError("frozen past scores a model alone: give a checkpoint or run id, no baseline")
+    check_source(baseline, model is not None, frozen_past)
     if model is not None:
         source = (FROZEN_PAST if frozen_past else MODEL) if baseline is None else OWN_PRESENT
     else:

@@ -14,7 +14,7 @@ from occprophet.cli import build_parser, demo_schedule, main
 from occprophet.config import load_config
 from occprophet.data import build_dataset, collate
 from occprophet.evaluate import (COMPARED_BASELINES, compare_with_baselines, evaluate,
-                                 format_comparison, frozen_past, save_summary, score_sources,
+                                 format_comparison, freeze_past, save_summary, score_sources,
                                  verdict)
 from occprophet.metrics import OccupancyMetric
 from occprophet.train.steps import TrainRunner, load_model, predicted_labels
@@ -78,7 +78,7 @@ def test_frozen_past_shows_the_model_only_the_present(checkpoint, capsys, smoke)
     future motion untouched; the CLI scores exactly the model on those inputs."""
     t = smoke.model.past_frames
     batch = collate([build_dataset(smoke, "val")[0]])
-    frozen = frozen_past(batch, t)
+    frozen = freeze_past(batch, t)
     assert not torch.equal(batch["images"][:, 0], batch["images"][:, t - 1])  # the input untouched
     for key in ("images", "intrinsics", "cam_to_ego", "img_aug"):
         for k in range(t):
@@ -99,7 +99,7 @@ def test_frozen_past_shows_the_model_only_the_present(checkpoint, capsys, smoke)
     with torch.no_grad():
         for index in range(2):
             sample = collate([build_dataset(cfg, "val")[index]])
-            by_hand.update_logits(model(frozen_past(sample, t))["occupancy"], sample["occupancy"])
+            by_hand.update_logits(model(freeze_past(sample, t))["occupancy"], sample["occupancy"])
     _same(result["metrics"], by_hand.compute())
     assert result["metrics"] != evaluate(cfg, model=model, limit=2)["metrics"]  # the past mattered
     assert main(["evaluate", "--baseline", "all-free", "--frozen-past", "--preset", "cpu-smoke"]) == 2
