@@ -34,6 +34,7 @@ import torch
 from .baselines import BASELINES, run_baseline, static_world
 from .config import Config
 from .data import build_dataset, collate
+from .data.batch import OBSERVED_FRAME_KEYS
 from .metrics import PRESENT_SLOT, OccupancyMetric
 
 MODEL = "model"
@@ -128,7 +129,7 @@ def freeze_past(batch: dict, past_frames: int) -> dict:
     labels and future motions are untouched, so only what the model can see of motion changes."""
     present = past_frames - 1
     frozen = dict(batch)
-    for key in ("images", "intrinsics", "cam_to_ego", "img_aug", "depth"):
+    for key in OBSERVED_FRAME_KEYS:
         if key in batch:                                             # (B, T, ...)
             frozen[key] = batch[key][:, present:present + 1].expand_as(batch[key]).clone()
     ego_motion = batch["ego_motion"].clone()                         # (B, S, 4, 4)

@@ -44,6 +44,8 @@ IMAGE_STD = (0.229, 0.224, 0.225)
 TENSOR_KEYS = ("images", "intrinsics", "cam_to_ego", "img_aug", "ego_motion", "occupancy",
                "flow", "flow_valid")
 METADATA_KEYS = ("sequence_id", "present_token", "dataset")
+#: the keys with one entry per observed frame, (B, T, ...) (``depth`` optional)
+OBSERVED_FRAME_KEYS = ("images", "intrinsics", "cam_to_ego", "img_aug", "depth")
 
 
 def sequence_frames(cfg: Config) -> int:
