@@ -47,9 +47,21 @@ def test_variant_forward_backward(overrides):
     assert not missing, f"parameters without gradient: {missing[:5]}"
 
 
+def _zero_gradient_by_construction(model) -> set[str]:
+    """Parameters whose gradient is exactly zero in exact arithmetic: the bias of each GCNet
+    context block's attention logits (one shift of every logit of a softmax over positions;
+    softmax is shift-invariant).  fp32 leaves a residue on some CPUs and none on others."""
+    from occprophet.model.image_encoder import ContextBlock
+
+    return {f"{name}.{rel}" for name, module in model.named_modules()
+            if isinstance(module, ContextBlock) for rel in ContextBlock.SHIFT_INVARIANT}
+
+
 def test_gradient_reaches_every_trainable_parameter_nonzero():
     """After one update (zero-initialised layers such as DCN offsets, context-block outputs and
-    the flow bias move off zero), every trainable parameter receives a non-zero gradient."""
+    the flow bias move off zero), every trainable parameter receives a non-zero gradient, except
+    those whose gradient is zero by construction (named by their rule, and checked to be zero up
+    to rounding)."""
     cfg = load_config("cpu-smoke", {"model.backbone": "r34-dcn-gc"})
     batch = random_batch(cfg, batch_size=2)
     torch.manual_seed(0)
@@ -61,11 +73,28 @@ def test_gradient_reaches_every_trainable_parameter_nonzero():
         model.loss(model(batch), batch)["loss"].backward()
         if _ == 0:
             optimizer.step()
-    dead = [n for n, p in model.named_parameters()
-            if p.requires_grad and (p.grad is None or p.grad.abs().sum() == 0)]
+    exempt = _zero_gradient_by_construction(model)
+    params = dict(model.named_parameters())
+    assert len(exempt) == 13 and exempt <= params.keys()   # one per r34 block of stages 2-4
+    dead = [n for n, p in params.items() if n not in exempt and p.requires_grad
+            and (p.grad is None or p.grad.abs().sum() == 0)]
     assert not dead, f"dead parameters: {dead}"
     frozen = [n for n, p in model.named_parameters() if not p.requires_grad]
     assert frozen and all(n.startswith("image_encoder.trunk.") for n in frozen)  # the stem only
+
+
+def test_context_block_logit_bias_gradient_is_zero_by_construction():
+    """The rule above, checked in float64 where rounding cannot hide it: the logit bias's
+    gradient is ~1e-16 of the logit weight's, while the block's other parameters learn."""
+    from occprophet.model.image_encoder import ContextBlock
+
+    torch.manual_seed(0)
+    block = ContextBlock(16).double()
+    torch.nn.init.normal_(block.channel_add[-1].weight)   # past its zero (identity) init
+    x = torch.randn(2, 16, 5, 7, dtype=torch.float64)
+    (block(x) * torch.randn(2, 16, 5, 7, dtype=torch.float64)).sum().backward()
+    bias, weight = block.attention_mask.bias.grad.abs().max(), block.attention_mask.weight.grad.abs().max()
+    assert weight > 1e-3 and bias <= 1e-12 * weight
 
 
 def test_same_seed_same_result_and_different_seed_differs():

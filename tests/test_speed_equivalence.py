@@ -5,8 +5,9 @@ E4A decoder runs its trilinear upsample and 3x3x3 conv channels-last on CPU (sam
 different fp32 rounding).  The references below are the obvious formulas, written out here
 from the modules' own submodules with plain permutes and NCDHW tensors everywhere, independent
 of the code under test.  Checks: float64 agreement to ~1e-14 (outputs, input and parameter
-gradients, train and eval mode), fp32 accuracy against that float64 run no worse than the
-reference's own, and the whole cpu-smoke / cpu-demo models with the references patched in.
+gradients, train and eval mode), fp32 accuracy against that float64 run about the reference's
+own (``check_equivalent`` says how that is posed), and the whole cpu-smoke / cpu-demo models
+with the references patched in.
 """
 
 from __future__ import annotations
@@ -93,23 +94,58 @@ def _errors(a: dict, b: dict) -> dict[str, float]:
                 / b[k].double().abs().max().clamp_min(1e-30)).item() for k in a}
 
 
+def smooth_activations(module: torch.nn.Module) -> torch.nn.Module:
+    """``module`` with every ReLU replaced by SiLU (in place; the layouts under test do not
+    depend on the activation)."""
+    for name, child in module.named_children():
+        if isinstance(child, torch.nn.ReLU):
+            setattr(module, name, torch.nn.SiLU())
+        else:
+            smooth_activations(child)
+    return module
+
+
+#: how much less accurate than the reference formulas the new layouts may be in fp32, per tensor
+FP32_ERROR_RATIO = 16
+
+
 def check_equivalent(module, new_forward, ref_forward, inputs, grad_out) -> None:
     """Same function: in float64 the two forwards (and all gradients) agree to ~1e-14; in fp32
-    the new one is no less accurate than the reference, both measured against the float64 run.
+    the new one is about as accurate as the reference, both measured against a float64 run.
 
-    (fp32-vs-fp32 alone would not do: a BatchNorm over B*T = 3 scene vectors or a GroupNorm of 4
-    values amplifies rounding, and the reference itself is then off by % in some gradients.)
+    Why the fp32 part is posed the way it is:
+    - fp32-vs-fp32 alone would not do: a BatchNorm over B*T = 3 scene vectors or a GroupNorm of
+      4 values amplifies rounding, and the reference itself is then off by % in some gradients.
+    - The fp32 check runs on a copy whose ReLUs are SiLUs.  A ReLU network's gradient is a
+      discontinuous function of its input: a pre-activation within rounding of 0 (measured on an
+      AVX-512 CPU: |h| = 2.6e-7 in a TAF FFN) falls on either side depending on which fp32
+      rounding the CPU produced, and one flipped unit moves a whole gradient by 1e-3 - 1e-2.
+      Whether the new path or the reference hits such a kink is a coin toss per CPU, not a
+      property of the layouts.  The real ReLU network is the float64 check's.
+    - The bound: per tensor, the new error <= FP32_ERROR_RATIO x the reference's (floored at the
+      reference's median over all tensors, so one tensor where the reference's rounding happened
+      to cancel does not set the bar).  Two summation orders of the same well-conditioned sums
+      scatter like random walks (new / reference up to 6x per tensor over 36 seeded E4A cases,
+      native AVX-512 and emulated AVX2); 16 is 4 bits of fp32's 24, while what this check is for
+      (a bf16 or otherwise lossy kernel, the channels-last BatchNorm statistics) is >= 2^8 off.
     """
     m64 = copy.deepcopy(module).double()
     truth = _run(m64, ref_forward, inputs.double(), grad_out.double())
     new64 = _run(m64, new_forward, inputs.double(), grad_out.double())
     for name, err in _errors(new64, truth).items():
         assert err < 1e-10, f"float64 {name}: relative diff {err:.3g}"
-    new32 = _errors(_run(module, new_forward, inputs, grad_out), truth)
-    ref32 = _errors(_run(module, ref_forward, inputs, grad_out), truth)
+
+    smooth = smooth_activations(copy.deepcopy(module))
+    truth = _run(smooth.double(), ref_forward, inputs.double(), grad_out.double())
+    smooth.float()
+    new32 = _errors(_run(smooth, new_forward, inputs, grad_out), truth)
+    ref32 = _errors(_run(smooth, ref_forward, inputs, grad_out), truth)
+    floor = torch.tensor(list(ref32.values())).median().item()
     for name in new32:
-        assert new32[name] <= max(2 * ref32[name], 1e-5), (
-            f"fp32 {name}: error {new32[name]:.3g} vs the reference's own {ref32[name]:.3g}")
+        bar = FP32_ERROR_RATIO * max(ref32[name], floor)
+        assert new32[name] <= bar, (
+            f"fp32 {name}: error {new32[name]:.3g} vs the reference's own {ref32[name]:.3g} "
+            f"(bar {bar:.3g})")
 
 
 # --------------------------------------------------------------------------- TAF
@@ -152,6 +188,22 @@ def test_e4a_matches_reference(mode, norm, cin, t, grid, layers):
     x, g = torch.randn(1, t, cin, *grid), torch.randn(1, t, 8, *grid)
     assert e4a(x).shape == (1, t, 8, *grid)
     check_equivalent(e4a, E4A.forward, reference_e4a, x, g)
+
+
+def test_fp32_check_rejects_a_lossy_kernel():
+    """The fp32 bar is not vacuous: the same function with its input rounded to bf16 (what a
+    lossy kernel does) passes the float64 agreement and fails the fp32 accuracy check."""
+    torch.manual_seed(0)
+    e4a = E4A(5, 8, timesteps=3, downsample_layers=3, window_size=4, channels_per_head=4)
+    x, g = torch.randn(1, 3, 5, 16, 16, 4), torch.randn(1, 3, 8, 16, 16, 4)
+
+    def lossy(m, feats):
+        if feats.dtype == torch.float32:
+            feats = feats.to(torch.bfloat16).float()
+        return reference_e4a(m, feats)
+
+    with pytest.raises(AssertionError, match="fp32 output"):
+        check_equivalent(e4a, lossy, reference_e4a, x, g)
 
 
 # --------------------------------------------------------------------------- whole models

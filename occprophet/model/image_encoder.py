@@ -37,7 +37,15 @@ class ContextBlock(nn.Module):
 
     The last conv is zero-initialised so that inserting the block into a (pretrained) ResNet does
     not change its output before training.
+
+    ``attention_mask.bias`` has a zero gradient by construction: it shifts every logit of a
+    softmax over the positions by the same amount, and softmax is shift-invariant (fp32 leaves
+    a rounding residue of either sign or none).  It is kept because the official GCNet / mmcv
+    block has it, and the paper-size parameter counts include it (one scalar per block).
     """
+
+    #: parameters (relative names) whose gradient is zero in exact arithmetic: see above
+    SHIFT_INVARIANT = ("attention_mask.bias",)
 
     def __init__(self, channels: int, ratio: float = 0.25) -> None:
         super().__init__()
