@@ -245,6 +245,8 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(result, indent=2))
     else:
+        if "model_input" in result:
+            print(f"model input: {result['model_input']}")
         print(format_table(result["metrics"]))
     return 0
 

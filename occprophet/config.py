@@ -21,7 +21,10 @@ Backbone = Literal["r18", "r34", "r34-dcn-gc", "r50"]
 Representation = Literal["e4a", "bev", "tpv"]
 ForecasterMode = Literal["conditional", "conditional_ta", "linear"]
 Architecture = Literal["occprophet", "ocfnet"]
-WarpMode = Literal["bilinear", "nearest", "off"]
+WarpMode = Literal["bilinear", "nearest", "off", "released"]
+#: where F_motion comes from: the cameras (the paper), or the observed frames' ground-truth
+#: occupancy (the world-model setting: forecasting without perception)
+InputMode = Literal["cameras", "occupancy"]
 Task = Literal["inflated-gmo", "fine-gmo", "inflated-gmo+fine-gso", "fine-gmo+fine-gso"]
 Precision = Literal["fp32", "bf16", "fp16"]
 #: model stages ``train.activation_checkpointing`` can recompute in the backward pass
@@ -113,6 +116,10 @@ class LossConfig(_Strict):
 
 class ModelConfig(_Strict):
     architecture: Architecture = "occprophet"
+    # "cameras": the paper (images -> lift -> F_motion); "occupancy": F_motion is each feature
+    # voxel's fraction of label voxels per class in the observed frames' ground truth, plus the
+    # pose channels; the image side is not built (model/occupancy_input.py)
+    input: InputMode = "cameras"
     # image side
     backbone: Backbone = "r34-dcn-gc"
     pretrained: str | None = None  # local path to a torchvision ResNet state dict
@@ -123,7 +130,10 @@ class ModelConfig(_Strict):
     depth_step: float = 0.5
     depth_mid_channels: int = Field(512, ge=1)
     lift_channels: int = Field(64, ge=1)  # LSS context channels (numC_Trans)
-    # temporal alignment
+    # temporal alignment: how past frames reach the present frame.  "bilinear" / "nearest":
+    # backward warp; "off": unwarped; "released": as the released code behaves (its warp copies
+    # 4 voxels): the past frames' features are zero, only their pose channels remain.  With
+    # input "occupancy" the labels are already in the present frame: only "released" changes it
     warp_mode: WarpMode = "bilinear"
     # voxel side
     # "batch" as upstream (SyncBN across GPUs); "group" for one-sample-per-worker training, where
@@ -146,6 +156,13 @@ class ModelConfig(_Strict):
     past_frames: int = Field(3, ge=1)
     future_frames: int = Field(4, ge=1)
     num_classes: int = Field(2, ge=2, le=3)
+
+    @property
+    def input_label(self) -> str:
+        """How results name what the model saw (summaries, the evaluator, the demo)."""
+        if self.input == "occupancy":
+            return "occupancy: ground-truth past occupancy in (world-model setting, no perception)"
+        return "cameras" + (" (released warp: past frames zero)" if self.warp_mode == "released" else "")
 
     @property
     def output_frames(self) -> int:
@@ -250,6 +267,10 @@ class Config(_Strict):
         h, w = self.cameras.image_size
         if h % 32 or w % 32:
             raise ValueError(f"cameras.image_size {h}x{w} must be multiples of 32 (ResNet stride)")
+        if self.model.input == "occupancy" and self.loss.depth_weight > 0:
+            raise ValueError(
+                f"loss.depth_weight={self.loss.depth_weight:g} supervises the image side's depth, "
+                "which model.input='occupancy' does not build: set loss.depth_weight=0")
         if self.model.architecture == "ocfnet" and self.model.backbone != "r50":
             # OCFNet is defined on ResNet50; other backbones would not be the baseline
             raise ValueError("model.architecture='ocfnet' requires model.backbone='r50'")

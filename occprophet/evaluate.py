@@ -34,7 +34,7 @@ import torch
 from .baselines import BASELINES, run_baseline, static_world
 from .config import Config
 from .data import build_dataset, collate
-from .data.batch import OBSERVED_FRAME_KEYS
+from .data.batch import OBSERVED_FRAME_KEYS, observed_occupancy
 from .metrics import PRESENT_SLOT, OccupancyMetric
 
 MODEL = "model"
@@ -125,13 +125,14 @@ def score_sources(cfg: Config, sources: Sequence[str], split: str = "val", *, mo
 
 def freeze_past(batch: dict, past_frames: int) -> dict:
     """A copy of ``batch`` whose observed frames all show the present: images, cameras (and the
-    optional depth) of frame T-1 in every observed slot, identity ego motion between them.  The
-    labels and future motions are untouched, so only what the model can see of motion changes."""
+    optional depth) and the observed occupancy (what a ``model.input: occupancy`` model reads)
+    of frame T-1 in every observed slot, identity ego motion between them.  The labels and
+    future motions are untouched, so only what the model can see of motion changes."""
     present = past_frames - 1
-    frozen = dict(batch)
+    frozen = dict(batch, observed_occupancy=observed_occupancy(batch, past_frames))
     for key in OBSERVED_FRAME_KEYS:
-        if key in batch:                                             # (B, T, ...)
-            frozen[key] = batch[key][:, present:present + 1].expand_as(batch[key]).clone()
+        if key in frozen:                                            # (B, T, ...)
+            frozen[key] = frozen[key][:, present:present + 1].expand_as(frozen[key]).clone()
     ego_motion = batch["ego_motion"].clone()                         # (B, S, 4, 4)
     ego_motion[:, :present] = torch.eye(4, dtype=ego_motion.dtype, device=ego_motion.device)
     frozen["ego_motion"] = ego_motion
@@ -182,6 +183,7 @@ def evaluate(cfg: Config, split: str = "val", *, baseline: str | None = None, mo
     result = {
         "preset": cfg.preset, "dataset": cfg.data.dataset, "split": split, "task": cfg.data.task,
         "sequences": count, "source": baseline if model is None else "model",
+        **({"model_input": cfg.model.input_label} if model is not None else {}),
         "metrics": metrics[source].compute(),
     }
     if frozen_past:
@@ -235,7 +237,7 @@ def compare_with_baselines(cfg: Config, model, limit: int | None = None,
                                           device=device, progress=progress, prefix=prefix)
     summary = _block(count, metrics)
     summary.update({"split": split, "preset": cfg.preset, "dataset": cfg.data.dataset,
-                    "class": "gmo", "unit": "percent"})
+                    "model_input": cfg.model.input_label, "class": "gmo", "unit": "percent"})
     summary["verdict"] = verdict(summary)
     if notes:
         summary["notes"] = notes
@@ -267,7 +269,8 @@ def _fmt(value: float | None) -> str:
 def format_comparison(summary: dict[str, Any]) -> str:
     """The side-by-side table (rows model + baselines; GMO IoU_c, IoU_f, ~IoU_f %) and verdict."""
     width = max(len(name) for name in (MODEL, *COMPARED_BASELINES)) + 2
-    lines = [f"GMO IoU (%) on {summary['val_sequences']} {summary.get('split', 'val')} sequences",
+    lines = [f"GMO IoU (%) on {summary['val_sequences']} {summary.get('split', 'val')} sequences"
+             + (f"; model input: {summary['model_input']}" if "model_input" in summary else ""),
              f"{'':{width}s} {'IoU_c':>7s} {'IoU_f':>7s} {'~IoU_f':>7s}"]
     rows = [(MODEL, summary["model"])] + list(summary["baselines"].items())
     for name, row in rows:

@@ -126,8 +126,9 @@ def profile(cfg: Config) -> dict[str, Any]:
         "representation": m.representation,
         "components": {"observer": m.observer, "forecaster": m.forecaster, "refiner": m.refiner},
         "downsample_layers": m.downsample_layers,
-        "input": {"cameras": cfg.cameras.num_cameras, "frames": m.past_frames,
-                  "image_size": list(cfg.cameras.image_size),
+        "input": {"source": m.input, "frames": m.past_frames,
+                  **({"cameras": cfg.cameras.num_cameras, "image_size": list(cfg.cameras.image_size)}
+                     if m.input == "cameras" else {}),
                   "feature_grid": list(cfg.grid.feature_shape),
                   "label_grid": list(cfg.grid.label_shape)},
         "params_m": round(trainable / 1e6, 3),

@@ -330,6 +330,27 @@ def test_missing_image(scratch):
     assert str(image) in next(iter(skip.skipped["missing_files"].values()))[0]
 
 
+def test_occupancy_input_reads_no_image(scratch, export_root):
+    """``model.input: occupancy`` (the world-model setting) reads labels and ego motion only: it
+    trains on a root without a single image, with the same labels as the camera reader."""
+    camera = Cam4DOccDataset(_reader_cfg(export_root), "train", augment=False)[1]
+    images = list(scratch.rglob("*.jpg"))
+    assert len(images) == (4 + 2) * 3 * 6    # (train + val) sequences x observed frames x cameras
+    for image in images:
+        image.unlink()
+    cfg = _reader_cfg(scratch, **{"model.input": "occupancy"})
+    ds = Cam4DOccDataset(cfg, "train", on_error="skip")
+    assert len(ds) == 4 and not ds.skipped["missing_files"]
+    sample = ds[1]
+    assert not {"images", "intrinsics", "cam_to_ego", "img_aug", "depth"} & sample.keys()
+    for key in ("ego_motion", "occupancy", "flow", "flow_valid"):
+        assert torch.equal(sample[key], camera[key]), key
+    from occprophet.model import build_model
+
+    batch = collate([sample, ds[2]])
+    assert build_model(cfg)(batch)["occupancy"].shape[:2] == (2, cfg.model.output_frames)
+
+
 def test_missing_label_file(scratch):
     ds = Cam4DOccDataset(_reader_cfg(scratch), "train", label_format="ragged")
     seg = ds.label_paths(_present(ds, 2))["segmentation"]

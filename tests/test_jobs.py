@@ -5,13 +5,13 @@ import os
 import secrets
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 from mlflow import MlflowClient
 from ports import allocate_ports
 from process_groups import stop_group
+from waiting import PATIENCE_S, exited, wait_for
 
 # one xdist group per Ray module: its tests share one cluster, on one worker (README)
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-jobs")]
@@ -38,16 +38,11 @@ def head(tmp_path_factory):
          "--disable-usage-stats"],
         env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     address = f"http://127.0.0.1:{dashboard}"
-    deadline = time.time() + 120
-    while time.time() < deadline:
-        ok = subprocess.run([RAY, "job", "list", "--address", address], env=env,
-                            capture_output=True, text=True)
-        if ok.returncode == 0:
-            break
-        assert proc.poll() is None, (tmp_path / "head.log").read_text()[-2000:]
-        time.sleep(2)
-    else:
-        pytest.fail("the Ray head did not come up: " + (tmp_path / "head.log").read_text()[-2000:])
+    wait_for("the Ray head to answer `ray job list`",
+             lambda: subprocess.run([RAY, "job", "list", "--address", address], env=env,
+                                    capture_output=True, text=True).returncode == 0,
+             died=exited(proc, "the head's `ray start`"),
+             log=lambda: (tmp_path / "head.log").read_text()[-2000:], poll_s=2)
     yield address, env
     stop_group(proc)  # exactly what this test started: the `ray start --block` group
 
@@ -55,12 +50,11 @@ def head(tmp_path_factory):
 def _submit(submit: list[str], env: dict) -> subprocess.CompletedProcess:
     """``ray job submit``, again while the head says its job agent has not registered yet (it
     answers ``ray job list`` before the node's agent takes submissions; seconds under load)."""
-    deadline = time.time() + 120
-    while True:
-        done = subprocess.run(submit, env=env, capture_output=True, text=True, timeout=900)
-        if done.returncode == 0 or "No available agent" not in done.stderr or time.time() > deadline:
-            return done
-        time.sleep(3)
+    def submitted():
+        done = subprocess.run(submit, env=env, capture_output=True, text=True, timeout=PATIENCE_S)
+        return None if "No available agent" in done.stderr else [done]
+
+    return wait_for("the head's job agent to take a submission", submitted, poll_s=3)[0]
 
 
 def test_ray_job_submit_trains_on_the_cluster(head, tmp_path):

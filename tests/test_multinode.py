@@ -20,6 +20,7 @@ import pytest
 from mlflow import MlflowClient
 from ports import allocate_ports
 from process_groups import stop_group
+from waiting import PATIENCE_S, exited, wait_for
 
 # one xdist group per Ray module: its tests share one cluster, on one worker (README)
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-multinode")]
@@ -128,30 +129,28 @@ class Cluster:
     def start(self) -> None:
         self._start("head", head=True)
         host, port = self.gcs.split(":")
-        deadline = time.time() + 120
-        while True:  # fail fast if the head dies before its GCS accepts connections
-            assert self.procs["head"].poll() is None, self.log("head")
-            assert time.time() < deadline, "the head did not come up: " + self.log("head")
+
+        def gcs_accepts() -> bool:
             try:
                 socket.create_connection((host, int(port)), timeout=1).close()
-                break
+                return True
             except OSError:
-                time.sleep(0.5)
+                return False
+
+        head_died = exited(self.procs["head"], "the head's `ray start`")
+        wait_for("the head's GCS to accept connections", gcs_accepts, died=head_died,
+                 log=lambda: self.log("head"))
         self.probe = subprocess.Popen([sys.executable, "-c", PROBE, self.dashboard], env=self.env,
                                       stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                       stderr=subprocess.DEVNULL, text=True, start_new_session=True)
-        deadline = time.time() + 120
         # workers start once the head is up: 4 nodes starting at once overload 2 cores
-        while not self.alive_nodes(timeout=120):
-            assert self.procs["head"].poll() is None, self.log("head")
-            assert time.time() < deadline, "the head did not come up: " + self.log("head")
-            time.sleep(1)
+        wait_for("the head node to be ALIVE in the state API", self.alive_nodes, died=head_died,
+                 log=lambda: self.log("head"), poll_s=1)
         attempts = dict.fromkeys(WORKER_NODES, 1)
         for name in WORKER_NODES:
             self._start(name)
-        deadline = time.time() + 240
-        while len(self.alive_nodes()) < 1 + len(WORKER_NODES):
-            assert self.procs["head"].poll() is None, self.log("head")
+
+        def complete() -> bool:
             for name in WORKER_NODES:
                 if self.procs[name].poll() is not None:
                     # `ray start` gave up, typically because on a busy machine the node's
@@ -160,26 +159,30 @@ class Cluster:
                     stop_group(self.procs.pop(name))  # leftovers of the failed attempt
                     attempts[name] += 1
                     self._start(name)
-            assert time.time() < deadline, f"cluster incomplete: {self.alive_nodes()}"
-            time.sleep(1)
+            return len(self.alive_nodes()) == 1 + len(WORKER_NODES)
 
-    def query(self, what: str, timeout: float = 60):
-        deadline = time.time() + timeout
-        while True:
+        wait_for(f"all {1 + len(WORKER_NODES)} nodes ALIVE", complete, died=head_died,
+                 log=lambda: f"alive: {self.alive_nodes()}\n" + self.log("head"), poll_s=1)
+
+    def query(self, what: str):
+        """The state API's answer (a list) to ``what``, asked again while it answers an error."""
+        last = {}
+
+        def answer():
             self.probe.stdin.write(what + "\n")
             self.probe.stdin.flush()
             line = self.probe.stdout.readline()
             assert line, "the state-API probe exited"
-            out = json.loads(line)
-            if not isinstance(out, dict):
-                return out
-            assert time.time() < deadline, f"state API: {out['error']}"
-            time.sleep(1)
+            last["out"] = json.loads(line)
+            return None if isinstance(last["out"], dict) else [last["out"]]
 
-    def alive_nodes(self, timeout: float = 60) -> dict[str, str]:
+        return wait_for(f"the state API to answer {what!r}", answer,
+                        log=lambda: f"last answer: {last.get('out')}", poll_s=1)[0]
+
+    def alive_nodes(self) -> dict[str, str]:
         """node id -> our name ('head', 'a', 'b', 'c') of the ALIVE nodes."""
         names = {}
-        for n in self.query("nodes", timeout):
+        for n in self.query("nodes"):
             if n["state"] == "ALIVE":
                 tag = [k[5:] for k in n["resources"] if k.startswith("node_") and k[5:] in WORKER_NODES]
                 names[n["node_id"]] = "head" if n["is_head"] else (tag[0] if tag else "?")
@@ -250,10 +253,9 @@ def test_strict_spread_run_survives_a_killed_node_on_the_spare_node(cluster):
                 + (root / "driver.out").read_text(errors="replace")[-2000:])
 
     try:
-        deadline = time.time() + 240
-        while not _registered(storage / name, 2) and time.time() < deadline and driver.poll() is None:
-            time.sleep(0.5)
-        assert _registered(storage / name, 2), "no checkpoint was registered\n" + driver_log()
+        wait_for("the run's checkpoint of step 2 to be registered",
+                 lambda: _registered(storage / name, 2), died=exited(driver, "the driver"),
+                 log=driver_log)
         nodes = cluster.alive_nodes()
         before = [a for a in _worker_groups(cluster)[-1] if a["state"] == "ALIVE"]
         before_nodes = sorted(nodes[a["node_id"]] for a in before)
@@ -264,7 +266,7 @@ def test_strict_spread_run_survives_a_killed_node_on_the_spare_node(cluster):
         killed_at = time.perf_counter() - start
         cluster.kill_node(victim)
 
-        driver.wait(timeout=300)
+        driver.wait(timeout=PATIENCE_S)
     finally:
         if driver.poll() is None:
             stop_group(driver, signal.SIGINT)

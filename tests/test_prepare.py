@@ -38,6 +38,7 @@ from occprophet.data.prepare.tables import PrepareDataError
 
 sys.path.insert(0, str(Path(__file__).parent))
 from raw_nuscenes import RawWriter, tok, yaw_quat  # noqa: E402
+from waiting import exited, wait_for
 
 # one xdist group per Ray module: its tests share one cluster, on one worker (README)
 pytestmark = pytest.mark.xdist_group("ray-prepare")
@@ -402,9 +403,10 @@ def test_kill_and_rerun(cluster, prepared, raw, tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
                             env=env)
-    deadline = time.time() + 180
-    while time.time() < deadline and len(list(compact.glob("*.npz"))) < 2 and proc.poll() is None:
-        time.sleep(0.05)
+    wait_for("the first run to have written 2 label windows",
+             lambda: len(list(compact.glob("*.npz"))) >= 2, died=exited(proc, "`data prepare`"),
+             log=lambda: proc.stderr.read().decode(errors="replace")[-2000:]
+             if proc.poll() is not None else "", poll_s=0.05)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
     stable, last = 0, None

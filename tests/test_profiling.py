@@ -1,7 +1,6 @@
 """Complexity of the paper-size models (counted on the meta device) and stage shapes."""
 
 import json
-import sys
 
 import pytest
 import torch

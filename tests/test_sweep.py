@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -22,6 +21,7 @@ from occprophet.sweep import (SweepPlan, SweepSettings, SweepSpecError, build_ta
 from occprophet.sweep.run import fitting_trials, trial_resources
 from occprophet.tracking import PARENT_TAG, STARTS_TAG, RunTracker
 from occprophet.train.driver import RunSpec, start_local_ray
+from waiting import PATIENCE_S, exited, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 SPACES = REPO / "tune_spaces"
@@ -262,21 +262,23 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(cluster, tm
     MlflowClient(uri).search_experiments()  # create the store now: polling must not race its migration
     with open(tmp_path / "first.log", "w") as log:
         first = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, cwd=tmp_path, env=env)
-        deadline = time.time() + 240
-        parent_id = None
-        while time.time() < deadline and first.poll() is None:  # wait: one trial done, one running
-            runs = MlflowClient(uri).search_runs(
-                [e.experiment_id for e in MlflowClient(uri).search_experiments()],
-                "tags.`occprophet.role` = 'sweep'")
-            if runs:
-                parent_id = runs[0].info.run_id
-                kids = _children(uri, parent_id)
-                if any(k.info.status == "FINISHED" for k in kids) and len(kids) == 2:
-                    break
-            time.sleep(1)
-        assert parent_id is not None and first.poll() is None, (tmp_path / "first.log").read_text()[-3000:]
+
+        def one_done_one_running() -> str | None:
+            """The parent run's id once one child run has finished and the other has started."""
+            client = MlflowClient(uri)
+            runs = client.search_runs([e.experiment_id for e in client.search_experiments()],
+                                      "tags.`occprophet.role` = 'sweep'")
+            if not runs:
+                return None
+            kids = _children(uri, runs[0].info.run_id)
+            done = [k for k in kids if k.info.status == "FINISHED"]
+            return runs[0].info.run_id if len(kids) == 2 and len(done) == 1 else None
+
+        parent_id = wait_for("the sweep to have one trial finished and the other running",
+                             one_done_one_running, died=exited(first, "the sweep driver"),
+                             log=lambda: (tmp_path / "first.log").read_text()[-3000:], poll_s=1)
         first.send_signal(signal.SIGINT)  # Ctrl-C on the sweep driver
-        assert first.wait(timeout=120) == 130, (tmp_path / "first.log").read_text()[-3000:]
+        assert first.wait(timeout=PATIENCE_S) == 130, (tmp_path / "first.log").read_text()[-3000:]
     kids = {k.data.tags["occprophet.sweep_variant"]: k for k in _children(uri, parent_id)}
     done = next(v for v, k in kids.items() if k.info.status == "FINISHED")
     cut = next(v for v in kids if v != done)
@@ -285,7 +287,7 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(cluster, tm
     before = sorted(p.name for p in done_dir.glob("checkpoint_step=*"))
 
     again = subprocess.run(args + ["--resume"], capture_output=True, text=True, cwd=tmp_path,
-                           env=env, timeout=400)
+                           env=env, timeout=PATIENCE_S)
     assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-3000:]
     kids = {k.data.tags["occprophet.sweep_variant"]: k for k in _children(uri, parent_id)}
     assert len(_children(uri, parent_id)) == 2  # no duplicate child runs

@@ -6,7 +6,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import pytest
@@ -16,6 +15,7 @@ from mlflow import MlflowClient
 from occprophet.config import load_config
 from occprophet.train.failures import PermanentTrainingError
 from occprophet.train.driver import RunSpec, run_training, start_local_ray, worker_env
+from waiting import PATIENCE_S, exited, wait_for
 
 # one xdist group per Ray module: its tests share one cluster, on one worker (README)
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-train")]
@@ -104,14 +104,13 @@ def test_killed_worker_restarts_from_checkpoint_and_matches(reference, store, cl
     outcome = {}
     thread = threading.Thread(target=lambda: outcome.update(run_training(cfg, spec)))
     thread.start()
-    deadline = time.time() + 300
-    while not _registered(root / "ray" / "killed", 2) and time.time() < deadline and thread.is_alive():
-        time.sleep(0.5)
-    assert _registered(root / "ray" / "killed", 2), "no checkpoint was registered"
+    wait_for("the run's checkpoint of step 2 to be registered",
+             lambda: _registered(root / "ray" / "killed", 2),
+             died=lambda: None if thread.is_alive() else f"the run ended first: {outcome}")
     pids = _train_worker_pids(cluster)
     assert pids
     os.kill(pids[-1], signal.SIGKILL)
-    thread.join(timeout=600)
+    thread.join(timeout=PATIENCE_S)
     assert outcome["error"] is None and outcome["steps"] == 6
     for key in (SCORE, "val/loss"):
         assert outcome["metrics"][key] == pytest.approx(reference["metrics"][key], rel=1e-5), key
@@ -143,16 +142,15 @@ def test_stopped_run_resumes_with_same_name(reference, store, cluster, tmp_path)
         args += ["--set", f"{key}={value}"]
     log = open(tmp_path / "first.log", "w")
     first = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    deadline = time.time() + 300
-    while not _registered(root / "ray" / "stopped", 2) and time.time() < deadline and first.poll() is None:
-        time.sleep(0.5)
-    assert _registered(root / "ray" / "stopped", 2), (tmp_path / "first.log").read_text()[-2000:]
+    first_log = lambda: (tmp_path / "first.log").read_text()[-2000:]  # noqa: E731
+    wait_for("the run's checkpoint of step 2 to be registered",
+             lambda: _registered(root / "ray" / "stopped", 2), died=exited(first, "the driver"),
+             log=first_log)
     os.killpg(first.pid, signal.SIGINT)  # Ctrl-C on the driver
-    first.wait(timeout=120)
-    deadline = time.time() + 60
-    while _train_worker_pids(cluster) and time.time() < deadline:  # wait for the old workers to go
-        time.sleep(1)
-    second = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    first.wait(timeout=PATIENCE_S)
+    wait_for("the stopped run's training workers to exit", lambda: not _train_worker_pids(cluster),
+             log=first_log, poll_s=1)
+    second = subprocess.run(args, capture_output=True, text=True, timeout=PATIENCE_S)
     assert second.returncode == 0, second.stderr[-3000:]
     run = MlflowClient(uri).search_runs(
         [MlflowClient(uri).get_experiment_by_name("occprophet").experiment_id],

@@ -20,9 +20,15 @@ flow_valid      (B, S, X', Y', Z')          bool     where ``flow`` is defined (
 depth           (B, T, N, H, W)             float32  *optional*: camera-z metres of the nearest LiDAR
                                                      point (synthetic: rendered depth) at each
                                                      network pixel (after ``img_aug``), 0 = none
+observed_occupancy (B, T, X, Y, Z)          uint8    *optional*: what a ``model.input: occupancy``
+                                                     model reads (default: the first T frames of
+                                                     ``occupancy``; ``evaluate --frozen-past`` sets it)
 ==============  ==========================  =======  =============================================
 
-Optional keys (``depth``) are not in ``TENSOR_KEYS``: a consumer checks ``"depth" in batch``.
+A batch for ``model.input: occupancy`` may lack the camera keys (``CAMERA_KEYS``): the Cam4DOcc
+readers then read no image.
+
+Optional keys (``depth``, ``observed_occupancy``) are not in ``TENSOR_KEYS``: a consumer checks ``"depth" in batch``.
 The Cam4DOcc reader takes ``depth`` from the ``data prepare --depth`` files when a key frame has
 one (original-pixel rows mapped through ``img_aug``: equal to projecting the sweep while each
 original pixel maps into one network pixel, else different at some pixels), else projects the
@@ -41,11 +47,13 @@ from .rig import surround_rig
 SEQUENCE_FRAMES = 7
 IMAGE_MEAN = (0.485, 0.456, 0.406)
 IMAGE_STD = (0.229, 0.224, 0.225)
-TENSOR_KEYS = ("images", "intrinsics", "cam_to_ego", "img_aug", "ego_motion", "occupancy",
-               "flow", "flow_valid")
+CAMERA_KEYS = ("images", "intrinsics", "cam_to_ego", "img_aug")
+LABEL_KEYS = ("ego_motion", "occupancy", "flow", "flow_valid")
+TENSOR_KEYS = CAMERA_KEYS + LABEL_KEYS
 METADATA_KEYS = ("sequence_id", "present_token", "dataset")
-#: the keys with one entry per observed frame, (B, T, ...) (``depth`` optional)
-OBSERVED_FRAME_KEYS = ("images", "intrinsics", "cam_to_ego", "img_aug", "depth")
+#: the keys with one entry per observed frame, (B, T, ...) (``depth``, ``observed_occupancy``
+#: optional)
+OBSERVED_FRAME_KEYS = ("images", "intrinsics", "cam_to_ego", "img_aug", "depth", "observed_occupancy")
 
 
 def sequence_frames(cfg: Config) -> int:
@@ -110,13 +118,21 @@ def random_batch(cfg: Config, batch_size: int = 1, device: str | torch.device = 
     return batch
 
 
+def observed_occupancy(batch: dict, past_frames: int) -> torch.Tensor:
+    """The labels a ``model.input: occupancy`` model sees: (B, T, X, Y, Z) uint8."""
+    if "observed_occupancy" in batch:
+        return batch["observed_occupancy"]
+    return batch["occupancy"][:, :past_frames]
+
+
 def collate(samples: list[dict]) -> dict:
     """Stack contract samples into a batch; metadata (and any non-tensor) become lists of length B."""
     batch: dict = {}
     for key in samples[0]:
         values = [s[key] for s in samples]
         batch[key] = torch.stack(values) if torch.is_tensor(values[0]) else list(values)
-    missing = [k for k in TENSOR_KEYS + METADATA_KEYS if k not in batch]
+    cameras = CAMERA_KEYS if any(k in batch for k in CAMERA_KEYS) else ()  # all or none
+    missing = [k for k in cameras + LABEL_KEYS + METADATA_KEYS if k not in batch]
     if missing:
         raise KeyError(f"collate: samples lack {missing}")
     return batch

@@ -10,6 +10,9 @@ voxel part, which turns that 4-D feature ``F_motion`` into future occupancy and 
 * OCFNet: 3-D ResNet encoder, per-level predictor blocks, 3-D FPN and multi-level heads
   (``OCFNetForecaster``).
 
+With ``model.input: occupancy`` (the world-model setting) no image side is built: F_motion is
+made from the observed frames' ground-truth labels (``occupancy_input.py``) + the pose channels.
+
 Use :func:`build_model` (one public builder); variants are config fields, not subclasses.
 """
 
@@ -22,6 +25,7 @@ import torch
 from torch import nn
 
 from ..config import Config, ModelConfig
+from ..data.batch import observed_occupancy
 from ..geometry import past_to_present, pose_channels, warp_to_present
 from .branch import ForecastBranch
 from .heads import FlowHead, OccupancyHead
@@ -29,6 +33,7 @@ from .image_encoder import ImageEncoder
 from .layers import batch_norm_to_group_norm, run_checkpointed
 from .lift import LiftSplat
 from .losses import DepthBins, LossWeights, total_loss
+from .occupancy_input import OccupancyInput
 from .ocfnet import OCFNetForecaster
 from .variants import representation_factory
 
@@ -72,13 +77,14 @@ class OccupancyForecaster(nn.Module):
     feature grid; slot 1 is the present, slots 2.. the future frames.  With
     ``loss.depth_weight > 0`` it also returns ``"depth"`` (B, T, N, D, h, w): the lift's depth
     *probabilities* (softmax over the D bins; bf16 where the image side's autocast keeps softmax
-    in bf16, e.g. on CPU -- the depth loss casts to fp32) for the depth loss.
+    in bf16, e.g. on CPU -- the depth loss casts to fp32) for the depth loss.  With
+    ``model.input: occupancy`` it reads the observed labels instead of the cameras.
     """
 
     def __init__(self, cfg: Config) -> None:
         super().__init__()
         m, g = cfg.model, cfg.grid
-        self.past_frames = m.past_frames
+        self.past_frames, self.input = m.past_frames, m.input
         self.grid_lower, self.voxel_size = g.lower, (g.feature_voxel,) * 3
         self.warp_mode = m.warp_mode
         self.loss_weights = LossWeights(cfg.loss.occupancy_weight, cfg.loss.flow_weight,
@@ -86,17 +92,23 @@ class OccupancyForecaster(nn.Module):
         self.depth_bins = DepthBins(m.depth_start, m.depth_step, m.image_stride)
         #: autocast dtype of the 2-D part (voxel modules, heads and losses stay fp32, as upstream)
         self.image_autocast = _AUTOCAST_DTYPES.get(cfg.train.precision)
-
-        self.image_encoder = ImageEncoder(m.backbone, m.fpn_channels, m.image_stride, m.pretrained)
-        self.lift = LiftSplat(
-            self.image_encoder.out_channels, m.depth_mid_channels, m.lift_channels,
-            m.depth_start, m.depth_stop, m.depth_step, cfg.cameras.image_size, m.image_stride,
-            g.lower, self.voxel_size, g.feature_shape)
-        motion_channels = m.lift_channels + POSE_CHANNELS
         #: ``train.activation_checkpointing``: stages recomputed in the backward pass
         self.checkpoint_stages = cfg.train.checkpoint_stages
-        self.image_encoder.trunk.checkpoint_blocks = "image_encoder" in self.checkpoint_stages
-        self.lift.checkpoint = "lift" in self.checkpoint_stages
+
+        if m.input == "cameras":
+            self.image_encoder = ImageEncoder(m.backbone, m.fpn_channels, m.image_stride,
+                                              m.pretrained)
+            self.lift = LiftSplat(
+                self.image_encoder.out_channels, m.depth_mid_channels, m.lift_channels,
+                m.depth_start, m.depth_stop, m.depth_step, cfg.cameras.image_size, m.image_stride,
+                g.lower, self.voxel_size, g.feature_shape)
+            self.image_encoder.trunk.checkpoint_blocks = "image_encoder" in self.checkpoint_stages
+            self.lift.checkpoint = "lift" in self.checkpoint_stages
+            voxel_channels = m.lift_channels
+        else:
+            self.occupancy_input = OccupancyInput(m.num_classes, g.feature_stride)
+            voxel_channels = self.occupancy_input.out_channels
+        motion_channels = voxel_channels + POSE_CHANNELS
         if m.architecture == "occprophet":
             self.voxel_net = DualBranchPredictor(m, motion_channels, g.feature_shape,
                                                  self.checkpoint_stages)
@@ -108,20 +120,17 @@ class OccupancyForecaster(nn.Module):
             batch_norm_to_group_norm(self.voxel_net)
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
-        images = batch["images"][:, : self.past_frames]                # (B, T, N, 3, H, W)
-        b, t, n = images.shape[:3]
-        geometry = [batch[k][:, :t] for k in ("intrinsics", "cam_to_ego", "img_aug")]
-
-        with self._image_autocast(images):
-            feats = self.image_encoder(images.flatten(0, 2))            # (BTN, Cf, h, w)
-            feats = feats.unflatten(0, (b, t, n))                       # (B, T, N, Cf, h, w)
-            lifted = self.lift(feats, *geometry, return_depth=self.loss_weights.depth > 0)
-        voxels, depth = lifted if isinstance(lifted, tuple) else (lifted, None)
-        voxels = voxels.float()                                         # (B, T, C, X, Y, Z)
+        t = self.past_frames
+        if self.input == "cameras":
+            voxels, depth = self._lift_cameras(batch)                   # (B, T, C, X, Y, Z)
+        else:  # already in the present frame
+            voxels, depth = self.occupancy_input(observed_occupancy(batch, t)), None
 
         # past frames into the present frame, then the motion cue as extra channels
         ego_motion = batch["ego_motion"].float()                        # (B, S, 4, 4)
-        if self.warp_mode != "off":
+        if self.warp_mode == "released":  # the released warp copies 4 voxels: the past is zero
+            voxels = torch.cat([torch.zeros_like(voxels[:, :-1]), voxels[:, -1:]], dim=1)
+        elif self.warp_mode != "off" and self.input == "cameras":
             voxels = warp_to_present(voxels, past_to_present(ego_motion, t),
                                      self.grid_lower, self.voxel_size, self.warp_mode)
         pose = pose_channels(ego_motion, t)                             # (B, T, 6)
@@ -131,6 +140,18 @@ class OccupancyForecaster(nn.Module):
         if depth is not None:
             outputs["depth"] = depth                                    # (B, T, N, D, h, w)
         return outputs
+
+    def _lift_cameras(self, batch: dict) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The image side: (voxels (B, T, C, X, Y, Z) in each frame's own grid, depth or None)."""
+        images = batch["images"][:, : self.past_frames]                # (B, T, N, 3, H, W)
+        b, t, n = images.shape[:3]
+        geometry = [batch[k][:, :t] for k in ("intrinsics", "cam_to_ego", "img_aug")]
+        with self._image_autocast(images):
+            feats = self.image_encoder(images.flatten(0, 2))            # (BTN, Cf, h, w)
+            feats = feats.unflatten(0, (b, t, n))                       # (B, T, N, Cf, h, w)
+            lifted = self.lift(feats, *geometry, return_depth=self.loss_weights.depth > 0)
+        voxels, depth = lifted if isinstance(lifted, tuple) else (lifted, None)
+        return voxels.float(), depth
 
     def loss(self, outputs: dict[str, torch.Tensor], batch: dict,
              class_weight: float | None = None) -> dict[str, torch.Tensor]:
@@ -147,7 +168,8 @@ class OccupancyForecaster(nn.Module):
 
     def parameter_groups(self, lr: float, backbone_lr_mult: float, weight_decay: float) -> list[dict]:
         """AdamW groups: the ResNet trunk at ``lr * backbone_lr_mult`` (official x0.1), rest at lr."""
-        trunk = [p for p in self.image_encoder.trunk.parameters() if p.requires_grad]
+        image_encoder = getattr(self, "image_encoder", None)
+        trunk = [p for p in image_encoder.trunk.parameters() if p.requires_grad] if image_encoder else []
         trunk_ids = {id(p) for p in trunk}
         rest = [p for p in self.parameters() if p.requires_grad and id(p) not in trunk_ids]
         return [

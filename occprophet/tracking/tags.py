@@ -17,12 +17,16 @@ PARENT_TAG = "mlflow.parentRunId"
 
 
 def variant_of(cfg: Any) -> str:
-    """Short variant string, e.g. ``occprophet/e4a/obs+fc=conditional+ref/r18/ds3``."""
+    """Short variant string, e.g. ``occprophet/e4a/obs+fc=conditional+ref/r18/ds3``; a model fed
+    ground-truth occupancy says so where the backbone would be (``.../occupancy-in/ds3``), and
+    the released code's warp adds ``/warp=released``."""
     m = cfg.model
+    seen = m.backbone if m.input == "cameras" else "occupancy-in"
+    warp = "/warp=released" if m.warp_mode == "released" else ""
     if m.architecture == "ocfnet":
-        return f"ocfnet/{m.backbone}"
+        return f"ocfnet/{seen}{warp}"
     parts = (["obs"] if m.observer else []) + [f"fc={m.forecaster}"] + (["ref"] if m.refiner else [])
-    return f"{m.architecture}/{m.representation}/{'+'.join(parts)}/{m.backbone}/ds{m.downsample_layers}"
+    return f"{m.architecture}/{m.representation}/{'+'.join(parts)}/{seen}/ds{m.downsample_layers}{warp}"
 
 
 @functools.lru_cache(maxsize=1)
@@ -77,6 +81,7 @@ def default_tags(cfg: Any | None = None) -> dict[str, str]:
         tags["preset"] = str(cfg.preset)
         tags["variant"] = variant_of(cfg)
         tags["architecture"] = str(cfg.model.architecture)
+        tags["input"] = str(cfg.model.input)  # "occupancy": never mistaken for a camera run
     commit, dirty = git_state()
     if commit:
         tags["git_commit"] = commit

@@ -114,7 +114,10 @@ class Cam4DOccDataset(Dataset):
         self.label_format, self.on_error = label_format, on_error
         self.augment = (split == "train") if augment is None else bool(augment)
         self.motion_beyond_window = motion_beyond_window
-        self.depth = DEPTH_MODES[cfg.data.depth_targets] if depth is None else bool(depth)
+        #: camera inputs (images, K, extrinsics, img_aug, depth) only for ``model.input: cameras``
+        self.cameras = cfg.model.input == "cameras"
+        self.depth = (DEPTH_MODES[cfg.data.depth_targets] if depth is None else bool(depth)) \
+            if self.cameras else False
         if int(lidar_columns) < 3:
             raise ValueError(f"lidar_columns must be >= 3 (x, y, z first), got {lidar_columns}")
         self.lidar_columns, self.min_depth = int(lidar_columns), float(min_depth)
@@ -182,7 +185,8 @@ class Cam4DOccDataset(Dataset):
 
     def _precheck(self, window: list[int]) -> bool:
         infos = [self.infos[i] for i in window]
-        absent, lacking_cams = missing_inputs(self.files, infos[:self.past], self.cfg.cameras.names,
+        cameras = self.cfg.cameras.names if self.cameras else ()
+        absent, lacking_cams = missing_inputs(self.files, infos[:self.past], cameras,
                                               self.files.label_files(infos[self.past - 1], self.label_format,
                                                                      self.task in SEGMENTATION_TASKS),
                                               self.min_depth if self.depth else None,
@@ -219,18 +223,20 @@ class Cam4DOccDataset(Dataset):
         infos = self.window_infos(index)
         present = infos[self.past - 1]
         observed = infos[:self.past]
-        images, intrinsics, cam_to_ego, img_aug, depth = self._images(observed, index, self._wants_depth(observed))
         occupancy, flow, flow_valid = self._labels(infos)
         sample = {
-            "images": images, "intrinsics": intrinsics, "cam_to_ego": cam_to_ego, "img_aug": img_aug,
             "ego_motion": torch.from_numpy(self._ego_motion(index)),
             "occupancy": torch.from_numpy(occupancy), "flow": torch.from_numpy(flow),
             "flow_valid": torch.from_numpy(flow_valid),
             "sequence_id": label_key(present), "present_token": str(present["token"]),
             "dataset": self.dataset_name,
         }
-        if depth is not None:
-            sample["depth"] = torch.from_numpy(depth)
+        if self.cameras:
+            images, intrinsics, cam_to_ego, img_aug, depth = self._images(
+                observed, index, self._wants_depth(observed))
+            sample.update(images=images, intrinsics=intrinsics, cam_to_ego=cam_to_ego, img_aug=img_aug)
+            if depth is not None:
+                sample["depth"] = torch.from_numpy(depth)
         return sample
 
     def _images(self, observed: list[dict], index: int, with_depth: bool):

@@ -92,23 +92,17 @@ _STD = np.asarray(IMAGE_STD, np.float32)
 _MEAN_T, _STD_T = torch.from_numpy(_MEAN).view(3, 1, 1), torch.from_numpy(_STD).view(3, 1, 1)
 
 
-def to_sample(seq: SyntheticSequence, debug: bool = False, depth: bool = False) -> dict:
+def to_sample(seq: SyntheticSequence, debug: bool = False, depth: bool = False,
+              cameras: bool = True) -> dict:
     """The batch contract without the batch dimension (+ metadata strings).
 
     ``depth`` adds the optional ``depth`` targets (T, N, H, W): the rendered camera-z depth in
     metres, 0 for sky (dense, unlike LiDAR).  ``debug`` adds ``depth`` and ``hit`` (T, N, H, W).
+    ``cameras=False`` (a ``model.input: occupancy`` model) leaves out the camera keys: labels,
+    ego motion and metadata only (the images are still rendered: the labels' visibility filter
+    is computed from them).
     """
-    t, n, h, w = seq.images.shape[:4]
-    # (T,N,H,W,3) -> (T,N,3,H,W), (x - mean) / std: numpy's float32 arithmetic, in place in the
-    # output tensor (a third of the time of numpy's temporaries at paper size)
-    images = torch.empty((t, n, 3, h, w), dtype=torch.float32)
-    images.copy_(torch.from_numpy(seq.images).permute(0, 1, 4, 2, 3))
-    images.sub_(_MEAN_T).div_(_STD_T)
     sample = {
-        "images": images,
-        "intrinsics": torch.from_numpy(np.broadcast_to(seq.intrinsics, (t, n, 3, 3)).copy()),
-        "cam_to_ego": torch.from_numpy(np.broadcast_to(seq.cam_to_ego, (t, n, 4, 4)).copy()),
-        "img_aug": torch.eye(3).expand(t, n, 3, 3).clone(),
         "ego_motion": torch.from_numpy(seq.ego_motion),
         "occupancy": torch.from_numpy(seq.occupancy),
         "flow": torch.from_numpy(seq.flow),
@@ -117,6 +111,20 @@ def to_sample(seq: SyntheticSequence, debug: bool = False, depth: bool = False) 
         "present_token": seq.present_token,
         "dataset": "synthetic",
     }
+    if not cameras and not debug:
+        return sample
+    t, n, h, w = seq.images.shape[:4]
+    # (T,N,H,W,3) -> (T,N,3,H,W), (x - mean) / std: numpy's float32 arithmetic, in place in the
+    # output tensor (a third of the time of numpy's temporaries at paper size)
+    images = torch.empty((t, n, 3, h, w), dtype=torch.float32)
+    images.copy_(torch.from_numpy(seq.images).permute(0, 1, 4, 2, 3))
+    images.sub_(_MEAN_T).div_(_STD_T)
+    sample.update({
+        "images": images,
+        "intrinsics": torch.from_numpy(np.broadcast_to(seq.intrinsics, (t, n, 3, 3)).copy()),
+        "cam_to_ego": torch.from_numpy(np.broadcast_to(seq.cam_to_ego, (t, n, 4, 4)).copy()),
+        "img_aug": torch.eye(3).expand(t, n, 3, 3).clone(),
+    })
     if depth or debug:
         sample["depth"] = torch.from_numpy(seq.depth)
     if debug:
@@ -148,6 +156,7 @@ class SyntheticDataset(Dataset):
         wanted = cfg.data.depth_targets == "on" or (
             cfg.data.depth_targets == "auto" and cfg.loss.depth_weight > 0)
         self.depth = wanted if depth is None else bool(depth)
+        self.cameras = cfg.model.input == "cameras"  # else labels and ego motion only
         self.options = {"ground_gso": ground_gso, "visibility_filter": visibility_filter,
                         "density": cfg.data.synthetic_density if density is None else density}
         self.length = cfg.data.train_sequences if split == "train" else cfg.data.val_sequences
@@ -178,7 +187,8 @@ class SyntheticDataset(Dataset):
         return self.sequence(index).tracks
 
     def __getitem__(self, index: int) -> dict:
-        return to_sample(self.sequence(index), debug=self.debug, depth=self.depth)
+        return to_sample(self.sequence(index), debug=self.debug, depth=self.depth,
+                         cameras=self.cameras)
 
 
 def bench(cfg: Config, n: int = 20, split: str = "train", start: int = 0) -> dict:
