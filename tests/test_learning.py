@@ -10,6 +10,11 @@
 2. *generalise*: a short run on fresh sequences must beat the non-learned references on held-out
    sequences: all-free (0) and the static world built from the model's own present frame.
 
+3. *the world-model setting* (``model.input: occupancy``: ground-truth past occupancy in, so the
+   voxel part must forecast, not see): memorising a few sequences must reproduce the moving
+   agents in the future slots, well above the ground-truth present copied forward and above
+   its own frozen past (README "The world-model setting" says what held-out runs reach).
+
 They are part of the default run (CI); ``python -m pytest -m learning`` runs only them.  Both run
 the real ``TrainRunner`` (the same steps Ray workers run) in-process, on one thread, as measured.
 """
@@ -25,6 +30,8 @@ from occprophet.evaluate import gmo_scores, score_sources
 from occprophet.metrics import OccupancyMetric
 from occprophet.train.steps import TrainRunner
 
+#: world-model memorise budget (calibrated: see the test's docstring)
+MEMORISE_FORECAST = {"data.train_sequences": 3, "data.val_sequences": 3, "train.max_steps": 240}
 #: memorising 2 sequences: no augmentation in the synthetic world, so each step sees one of them
 MEMORISE = {"data.train_sequences": 2, "data.val_sequences": 2, "train.max_steps": 280,
             "loss.class_weight_final": 3.0, "train.figures": False, "data.num_workers": 0}
@@ -68,3 +75,34 @@ def test_short_run_beats_the_baselines_on_held_out_sequences():
     assert scores["all-free"]["iou_f_pooled"] == 0
     assert model["iou_c"] > 5
     assert model["iou_f_pooled"] > own_present["iou_f_pooled"] > 0
+
+
+#: the world-model setting at the cpu-smoke size, features at the label grid (as cpu-forecast)
+FORECAST = {"model.input": "occupancy", "grid.feature_stride": 1, "train.figures": False,
+            "data.num_workers": 0, "data.synthetic_density": 2.0}
+
+
+def _train(cfg, batches=None):
+    runner = TrainRunner(cfg)
+    for step in range(cfg.train.max_steps):
+        runner.train_step(batches[step % len(batches)] if batches else runner.next_batch())
+    return runner
+
+
+@pytest.mark.learning
+def test_world_model_memorises_the_motion_of_a_few_sequences():
+    """Three training sequences, past labels in: the forecast reproduces where the agents go,
+    far above the ground-truth present copied forward (which scores every parked agent), and far
+    above the same model fed a frozen past: it is the motion it sees that places them.
+    (Measured: ~IoU_f 56.1 against 23.1 for the static world at 240 steps.)"""
+    cfg = load_config("cpu-smoke", {**FORECAST, **MEMORISE_FORECAST})
+    train_set = TrainRunner(cfg).train_set
+    runner = _train(cfg, [collate([train_set[i]]) for i in range(len(train_set))])
+    count, metrics, _ = score_sources(cfg, ["model", "model-frozen-past", "oracle-static-world"],
+                                      split="train", model=runner.model)
+    scores = {name: gmo_scores(m) for name, m in metrics.items()}
+    print(f"world model, memorise {count} sequences: {scores}")
+    model = scores["model"]
+    assert model["iou_c"] >= 80
+    assert model["iou_f_pooled"] >= scores["oracle-static-world"]["iou_f_pooled"] + 20, scores
+    assert model["iou_f_pooled"] >= scores["model-frozen-past"]["iou_f_pooled"] + 15, scores

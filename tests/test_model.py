@@ -57,6 +57,7 @@ def _zero_gradient_by_construction(model) -> set[str]:
             if isinstance(module, ContextBlock) for rel in ContextBlock.SHIFT_INVARIANT}
 
 
+@pytest.mark.numerics
 def test_gradient_reaches_every_trainable_parameter_nonzero():
     """After one update (zero-initialised layers such as DCN offsets, context-block outputs and
     the flow bias move off zero), every trainable parameter receives a non-zero gradient, except
@@ -83,6 +84,7 @@ def test_gradient_reaches_every_trainable_parameter_nonzero():
     assert frozen and all(n.startswith("image_encoder.trunk.") for n in frozen)  # the stem only
 
 
+@pytest.mark.numerics
 def test_context_block_logit_bias_gradient_is_zero_by_construction():
     """The rule above, checked in float64 where rounding cannot hide it: the logit bias's
     gradient is ~1e-16 of the logit weight's, while the block's other parameters learn."""

@@ -150,6 +150,7 @@ def check_equivalent(module, new_forward, ref_forward, inputs, grad_out) -> None
 
 # --------------------------------------------------------------------------- TAF
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("shape", [(1, 3, 16, 8, 8, 2), (2, 3, 16, 6, 5, 3), (1, 9, 16, 4, 4, 1)])
 @pytest.mark.parametrize("residual", [False, True])
 def test_taf_matches_reference(shape, residual):
@@ -175,6 +176,7 @@ def test_taf_output_memory_format_contract():
 
 # --------------------------------------------------------------------------- E4A
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("mode", ["train", "eval"])
 @pytest.mark.parametrize("norm", ["batch", "group"])
 @pytest.mark.parametrize("cin,t,grid,layers", [(5, 3, (16, 16, 4), 3), (8, 2, (7, 9, 3), 2),
@@ -190,6 +192,7 @@ def test_e4a_matches_reference(mode, norm, cin, t, grid, layers):
     check_equivalent(e4a, E4A.forward, reference_e4a, x, g)
 
 
+@pytest.mark.numerics
 def test_fp32_check_rejects_a_lossy_kernel():
     """The fp32 bar is not vacuous: the same function with its input rounded to bf16 (what a
     lossy kernel does) passes the float64 agreement and fails the fp32 accuracy check."""
@@ -221,6 +224,7 @@ def _model_and_motion(preset: str):
     return model, batch, captured["x"]
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("preset", ["cpu-smoke", "cpu-demo"])
 def test_model_matches_reference_formulas(preset):
     model, batch, motion = _model_and_motion(preset)
@@ -258,6 +262,7 @@ def test_model_matches_reference_formulas(preset):
 
 # --------------------------------------------------------------------------- issue 12 rewrites
 
+@pytest.mark.numerics
 def test_branch_matches_stored_64ce502_reference():
     """A small ForecastBranch against outputs/gradients saved from the implementation at 64ce502
     (tests/make_branch_reference.py): float64 training mode (BatchNorm batch statistics) to

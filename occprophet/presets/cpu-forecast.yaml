@@ -7,4 +7,8 @@ description: >
 base: cpu-demo
 grid: {feature_stride: 1}
 model: {input: occupancy}
-loss: {depth_weight: 0.0}
+# class weight 5 -> 2 (measured, 400 steps: ~IoU_f 36.0 against 29.1 with cpu-demo's 20 -> 10:
+# the present is given, so a high weight only paints every uncertain future voxel)
+loss: {depth_weight: 0.0, class_weight: 5.0, class_weight_final: 2.0}
+# 2 workers x 350 steps (~1.6 s a step on 2 cores) plus validations: ~10 min of training
+data: {train_sequences: 700}
