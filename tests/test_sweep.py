@@ -203,6 +203,7 @@ def test_component_sweep_logs_a_child_per_trial_under_one_parent_and_the_table(c
     client = MlflowClient(uri)
     parent = client.get_run(summary["parent_run_id"])
     assert parent.info.status == "FINISHED" and parent.data.tags["occprophet.role"] == "sweep"
+    assert parent.data.tags["input"] == "cameras"  # the world-model setting would say "occupancy"
     assert parent.data.params["sweep.name"] == "components"
     children = client.search_runs([parent.info.experiment_id],
                                   f"tags.`{PARENT_TAG}` = '{parent.info.run_id}'")

@@ -254,10 +254,14 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
         _say(f"warning: {text}; waiting for the cluster to scale up{hint}")
     max_concurrent = settings.max_concurrent or spec.max_concurrent or max(fits, 1)
 
+    first = plan.trial_config(plan.trial_variants[0].name if spec.is_grid else None,
+                              plan.trial_seeds[0])
     tracker = RunTracker(uri, experiment, system_metrics=False)
+    # "input": a sweep of the world-model setting is never mistaken for a camera sweep
     tracker.start(name, None, tags={ROLE_TAG: "sweep", SWEEP_TAG: name,
                                    "occprophet.sweep_spec": plan.source,
-                                   "occprophet.storage": experiment_dir})
+                                   "occprophet.storage": experiment_dir,
+                                   "input": first.model.input})
     tracker.log_config(spec)  # sweep.* params + the resolved spec as config.yaml
     tracker.client.log_text(tracker.run_id, Path(plan.source).read_text(), SPEC_ARTIFACT)
     tracker.client.log_dict(tracker.run_id, plan.model_dump(mode="json"), "plan.json")
@@ -265,8 +269,6 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
                        worker_env=worker_env())
     trainable = tune.with_resources(tune.with_parameters(run_trial, runtime=runtime),
                                     {"CPU": res.driver_cpus, "memory": res.driver_memory_mb * 2**20})
-    first = plan.trial_config(plan.trial_variants[0].name if spec.is_grid else None,
-                              plan.trial_seeds[0])
     _say(f"{'resuming' if settings.resume else 'starting'} {name}: {combos} trial(s), "
          f"{max_concurrent} at a time, each {run.workers} worker(s) x {format_resources(worker_resources(run))}; "
          f"MLflow parent run {tracker.run_id} at {uri}")
