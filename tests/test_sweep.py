@@ -257,8 +257,11 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(cluster, tm
             "--preset", "cpu-smoke", "--only", "full", "no-all", "--address", cluster,
             "--storage", str(tmp_path / "sweeps"), "--mlflow-uri", uri, "--workers", "1",
             "--cpus-per-worker", "1", "--gpus-per-worker", "0", "--max-concurrent", "1",
-            "--max-failures", "0", *sum((["--set", s] for s in SHRINK if "max_steps" not in s), []),
-            "--max-steps", "4"]
+            "--max-failures", "0", *sum((["--set", s] for s in SHRINK if "max_steps" not in s
+                                          and "val_every" not in s), []),
+            # long enough that the second trial is still training when Ctrl-C lands (at 4 steps
+            # the small w/o All trial finished between being seen running and the SIGINT)
+            "--set", "train.val_every=8", "--max-steps", "24"]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     MlflowClient(uri).search_experiments()  # create the store now: polling must not race its migration
     with open(tmp_path / "first.log", "w") as log:
@@ -277,7 +280,7 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(cluster, tm
 
         parent_id = wait_for("the sweep to have one trial finished and the other running",
                              one_done_one_running, died=exited(first, "the sweep driver"),
-                             log=lambda: (tmp_path / "first.log").read_text()[-3000:], poll_s=1)
+                             log=lambda: (tmp_path / "first.log").read_text()[-3000:], poll_s=0.5)
         first.send_signal(signal.SIGINT)  # Ctrl-C on the sweep driver
         assert first.wait(timeout=PATIENCE_S) == 130, (tmp_path / "first.log").read_text()[-3000:]
     kids = {k.data.tags["occprophet.sweep_variant"]: k for k in _children(uri, parent_id)}
