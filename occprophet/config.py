@@ -158,6 +158,11 @@ class ModelConfig(_Strict):
     num_classes: int = Field(2, ge=2, le=3)
 
     @property
+    def uses_cameras(self) -> bool:
+        """Whether the model (and so the readers) needs the camera inputs."""
+        return self.input == "cameras"
+
+    @property
     def input_label(self) -> str:
         """How results name what the model saw (summaries, the evaluator, the demo)."""
         if self.input == "occupancy":

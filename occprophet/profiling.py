@@ -128,7 +128,7 @@ def profile(cfg: Config) -> dict[str, Any]:
         "downsample_layers": m.downsample_layers,
         "input": {"source": m.input, "frames": m.past_frames,
                   **({"cameras": cfg.cameras.num_cameras, "image_size": list(cfg.cameras.image_size)}
-                     if m.input == "cameras" else {}),
+                     if m.uses_cameras else {}),
                   "feature_grid": list(cfg.grid.feature_shape),
                   "label_grid": list(cfg.grid.label_shape)},
         "params_m": round(trainable / 1e6, 3),

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from occprophet.config import load_config
-from occprophet.data.batch import IMAGE_MEAN, IMAGE_STD
+from occprophet.data.batch import CAMERA_KEYS, IMAGE_MEAN, IMAGE_STD
 from occprophet.data.cam4docc import (FINE_GMO, FINE_GSO, Cam4DOccDataError, Cam4DOccDataset,
                                       build_windows, collate, fine_class_map, fine_to_present,
                                       frame_to_frame, label_key, load_infos, matrix_to_quaternion,
@@ -342,7 +342,7 @@ def test_occupancy_input_reads_no_image(scratch, export_root):
     ds = Cam4DOccDataset(cfg, "train", on_error="skip")
     assert len(ds) == 4 and not ds.skipped["missing_files"]
     sample = ds[1]
-    assert not {"images", "intrinsics", "cam_to_ego", "img_aug", "depth"} & sample.keys()
+    assert not {*CAMERA_KEYS, "depth"} & sample.keys()
     for key in ("ego_motion", "occupancy", "flow", "flow_valid"):
         assert torch.equal(sample[key], camera[key]), key
     from occprophet.model import build_model

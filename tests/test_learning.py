@@ -82,13 +82,6 @@ FORECAST = {"model.input": "occupancy", "grid.feature_stride": 1, "train.figures
             "data.num_workers": 0, "data.synthetic_density": 2.0}
 
 
-def _train(cfg, batches=None):
-    runner = TrainRunner(cfg)
-    for step in range(cfg.train.max_steps):
-        runner.train_step(batches[step % len(batches)] if batches else runner.next_batch())
-    return runner
-
-
 @pytest.mark.learning
 def test_world_model_memorises_the_motion_of_a_few_sequences():
     """Three training sequences, past labels in: the forecast reproduces where the agents go,
@@ -96,8 +89,10 @@ def test_world_model_memorises_the_motion_of_a_few_sequences():
     above the same model fed a frozen past: it is the motion it sees that places them.
     (Measured: ~IoU_f 56.1 against 23.1 for the static world at 240 steps.)"""
     cfg = load_config("cpu-smoke", {**FORECAST, **MEMORISE_FORECAST})
-    train_set = TrainRunner(cfg).train_set
-    runner = _train(cfg, [collate([train_set[i]]) for i in range(len(train_set))])
+    runner = TrainRunner(cfg)
+    samples = [collate([runner.train_set[i]]) for i in range(len(runner.train_set))]
+    for step in range(cfg.train.max_steps):
+        runner.train_step(samples[step % len(samples)])
     count, metrics, _ = score_sources(cfg, ["model", "model-frozen-past", "oracle-static-world"],
                                       split="train", model=runner.model)
     scores = {name: gmo_scores(m) for name, m in metrics.items()}

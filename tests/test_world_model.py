@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from occprophet.config import ConfigError, load_config
-from occprophet.data.batch import observed_occupancy, random_batch
+from occprophet.data.batch import CAMERA_KEYS, observed_occupancy, random_batch
 from occprophet.evaluate import freeze_past
 from occprophet.model import build_model
 from occprophet.model.occupancy_input import OccupancyInput
@@ -77,8 +77,7 @@ def test_no_image_side_is_built_and_profile_reports_what_exists():
     assert report["input"]["source"] == "occupancy" and "image_size" not in report["input"]
     assert report["params_m"] == pytest.approx(sum(p.numel() for p in model.parameters()) / 1e6,
                                                abs=1e-3)
-    no_cameras = {k: v for k, v in batch.items() if k not in ("images", "intrinsics",
-                                                              "cam_to_ego", "img_aug")}
+    no_cameras = {k: v for k, v in batch.items() if k not in CAMERA_KEYS}
     assert torch.equal(_forecast(model, no_cameras)["occupancy"],
                        _forecast(model, batch)["occupancy"])
 

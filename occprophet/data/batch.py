@@ -28,7 +28,8 @@ observed_occupancy (B, T, X, Y, Z)          uint8    *optional*: what a ``model.
 A batch for ``model.input: occupancy`` may lack the camera keys (``CAMERA_KEYS``): the Cam4DOcc
 readers then read no image.
 
-Optional keys (``depth``, ``observed_occupancy``) are not in ``TENSOR_KEYS``: a consumer checks ``"depth" in batch``.
+Optional keys (``depth``, ``observed_occupancy``) are not in ``TENSOR_KEYS``: a consumer checks
+``"depth" in batch``.
 The Cam4DOcc reader takes ``depth`` from the ``data prepare --depth`` files when a key frame has
 one (original-pixel rows mapped through ``img_aug``: equal to projecting the sweep while each
 original pixel maps into one network pixel, else different at some pixels), else projects the

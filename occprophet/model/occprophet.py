@@ -84,7 +84,7 @@ class OccupancyForecaster(nn.Module):
     def __init__(self, cfg: Config) -> None:
         super().__init__()
         m, g = cfg.model, cfg.grid
-        self.past_frames, self.input = m.past_frames, m.input
+        self.past_frames, self.uses_cameras = m.past_frames, m.uses_cameras
         self.grid_lower, self.voxel_size = g.lower, (g.feature_voxel,) * 3
         self.warp_mode = m.warp_mode
         self.loss_weights = LossWeights(cfg.loss.occupancy_weight, cfg.loss.flow_weight,
@@ -95,7 +95,7 @@ class OccupancyForecaster(nn.Module):
         #: ``train.activation_checkpointing``: stages recomputed in the backward pass
         self.checkpoint_stages = cfg.train.checkpoint_stages
 
-        if m.input == "cameras":
+        if m.uses_cameras:
             self.image_encoder = ImageEncoder(m.backbone, m.fpn_channels, m.image_stride,
                                               m.pretrained)
             self.lift = LiftSplat(
@@ -121,7 +121,7 @@ class OccupancyForecaster(nn.Module):
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
         t = self.past_frames
-        if self.input == "cameras":
+        if self.uses_cameras:
             voxels, depth = self._lift_cameras(batch)                   # (B, T, C, X, Y, Z)
         else:  # already in the present frame
             voxels, depth = self.occupancy_input(observed_occupancy(batch, t)), None
@@ -130,7 +130,7 @@ class OccupancyForecaster(nn.Module):
         ego_motion = batch["ego_motion"].float()                        # (B, S, 4, 4)
         if self.warp_mode == "released":  # the released warp copies 4 voxels: the past is zero
             voxels = torch.cat([torch.zeros_like(voxels[:, :-1]), voxels[:, -1:]], dim=1)
-        elif self.warp_mode != "off" and self.input == "cameras":
+        elif self.warp_mode != "off" and self.uses_cameras:
             voxels = warp_to_present(voxels, past_to_present(ego_motion, t),
                                      self.grid_lower, self.voxel_size, self.warp_mode)
         pose = pose_channels(ego_motion, t)                             # (B, T, 6)

@@ -115,7 +115,7 @@ class Cam4DOccDataset(Dataset):
         self.augment = (split == "train") if augment is None else bool(augment)
         self.motion_beyond_window = motion_beyond_window
         #: camera inputs (images, K, extrinsics, img_aug, depth) only for ``model.input: cameras``
-        self.cameras = cfg.model.input == "cameras"
+        self.cameras = cfg.model.uses_cameras
         self.depth = (DEPTH_MODES[cfg.data.depth_targets] if depth is None else bool(depth)) \
             if self.cameras else False
         if int(lidar_columns) < 3:

@@ -156,7 +156,7 @@ class SyntheticDataset(Dataset):
         wanted = cfg.data.depth_targets == "on" or (
             cfg.data.depth_targets == "auto" and cfg.loss.depth_weight > 0)
         self.depth = wanted if depth is None else bool(depth)
-        self.cameras = cfg.model.input == "cameras"  # else labels and ego motion only
+        self.cameras = cfg.model.uses_cameras  # else labels and ego motion only
         self.options = {"ground_gso": ground_gso, "visibility_filter": visibility_filter,
                         "density": cfg.data.synthetic_density if density is None else density}
         self.length = cfg.data.train_sequences if split == "train" else cfg.data.val_sequences
