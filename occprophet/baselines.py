@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from .config import Config
+from .data.batch import IGNORE_LABEL
 
 BaselineFn = Callable[..., torch.Tensor]
 BASELINES: dict[str, BaselineFn] = {}
@@ -70,7 +71,7 @@ def all_free(batch: dict, cfg: Config, **_: Any) -> torch.Tensor:
 
 
 @register_baseline("oracle-static-world")
-def oracle_static_world(batch: dict, cfg: Config, ignore_index: int = 255, **_: Any) -> torch.Tensor:
+def oracle_static_world(batch: dict, cfg: Config, ignore_index: int = IGNORE_LABEL, **_: Any) -> torch.Tensor:
     """The ground-truth present frame (index past_frames-1) in every slot; its ignore voxels -> free."""
     occ = _occupancy(batch)
     present_index = cfg.model.past_frames - 1

@@ -232,6 +232,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
         path = args.checkpoint or _download_best_checkpoint(args)
         model, cfg, _meta = load_model(path, device)
+        _refuse_model_overrides(args.overrides)
         if args.overrides or args.preset_given:  # score the checkpoint on that data (split, world)
             data = load_config(args.preset, args.overrides).data.model_dump(mode="json")
             cfg = cfg.model_validate({**cfg.model_dump(mode="json"), "data": data})
@@ -249,6 +250,18 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
             print(f"model input: {result['model_input']}")
         print(format_table(result["metrics"]))
     return 0
+
+
+def _refuse_model_overrides(overrides: list[str]) -> None:
+    """A checkpoint brings its own model and training config: only ``data.*`` can change what
+    it is scored on.  Anything else would be dropped, so say so instead of scoring something
+    other than what the user believes they asked for."""
+    from .config import parse_override
+
+    ignored = [text for text in overrides if not parse_override(text)[0].startswith("data.")]
+    if ignored:
+        raise ValueError(f"with --checkpoint / --run-id only data.* can be --set (the model and "
+                         f"its training config are the checkpoint's): {', '.join(ignored)}")
 
 
 def _download_best_checkpoint(args: argparse.Namespace) -> str:
@@ -412,7 +425,6 @@ def main(argv: list[str] | None = None) -> int:
     args, unknown = parser.parse_known_args(argv)
     if unknown:  # say it with the verb's usage, not the top-level one
         getattr(args, "verb_parser", parser).error(f"unrecognized arguments: {' '.join(unknown)}")
-    args.preset_given = "--preset" in argv
     try:
         return args.fn(args)
     except KeyboardInterrupt:

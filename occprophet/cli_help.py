@@ -48,9 +48,20 @@ def add_verb(sub, name: str, text: str, **kwargs) -> argparse.ArgumentParser:
     return p
 
 
+class _StoreGiven(argparse.Action):
+    """Store the value and note that it was given (``args.preset_given``), however it was
+    spelled: ``--preset X``, ``--preset=X`` or an abbreviation argparse accepts."""
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        setattr(namespace, self.dest, values)
+        setattr(namespace, f"{self.dest}_given", True)
+
+
 def add_config_args(p: argparse.ArgumentParser, default: str = "cpu-smoke") -> None:
     """``--preset`` (default ``default``) and repeatable ``--set KEY=VALUE``."""
-    p.add_argument("--preset", default=default, help=f"named config ({', '.join(list_presets())})")
+    p.add_argument("--preset", default=default, action=_StoreGiven,
+                   help=f"named config ({', '.join(list_presets())})")
+    p.set_defaults(preset_given=False)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set model.forecaster=linear (repeatable)")
 

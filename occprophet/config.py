@@ -143,6 +143,9 @@ class ModelConfig(_Strict):
     representation: Representation = "e4a"
     observer: bool = True
     forecaster: ForecasterMode = "conditional"
+    # the Forecaster's spatial kernel (official ``kernel_size``, default 1: a per-voxel map over
+    # time); odd, > 1 lets the time-folded map see the neighbours an agent comes from
+    forecaster_kernel_size: int = Field(1, ge=1)
     refiner: bool = True
     downsample_layers: int = Field(3, ge=1, le=4)
     window_size: int = Field(7, ge=1)

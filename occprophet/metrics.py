@@ -43,6 +43,8 @@ from typing import Any, Iterable
 import torch
 import torch.nn.functional as F
 
+from .data.batch import IGNORE_LABEL
+
 CLASS_NAMES: dict[int, tuple[str, ...]] = {2: ("gmo",), 3: ("gmo", "gso")}
 PRESENT_SLOT = 1  # slot 0 is t-1, slot 1 the present, slots 2.. the future
 
@@ -55,7 +57,7 @@ def class_names(num_classes: int) -> tuple[str, ...]:
 
 
 def confusion_matrix(pred: torch.Tensor, target: torch.Tensor, num_classes: int,
-                     ignore_index: int = 255) -> torch.Tensor:
+                     ignore_index: int = IGNORE_LABEL) -> torch.Tensor:
     """``hist[gt, pred]`` (K, K) int64 over voxels whose target is not ``ignore_index``.
 
     ``pred`` and ``target`` are integer label tensors of the same shape (any dtype that holds
@@ -108,7 +110,7 @@ class OccupancyMetric:
     inputs' device and only the (T', K, K) counts are copied back.
     """
 
-    def __init__(self, num_classes: int, future_frames: int, ignore_index: int = 255):
+    def __init__(self, num_classes: int, future_frames: int, ignore_index: int = IGNORE_LABEL):
         class_names(num_classes)  # validates
         if future_frames < 1:
             raise ValueError(f"future_frames must be >= 1, got {future_frames}")
@@ -119,7 +121,7 @@ class OccupancyMetric:
         self.samples = 0
 
     @classmethod
-    def from_config(cls, cfg: Any, ignore_index: int = 255) -> OccupancyMetric:
+    def from_config(cls, cfg: Any, ignore_index: int = IGNORE_LABEL) -> OccupancyMetric:
         return cls(cfg.model.num_classes, cfg.model.future_frames, ignore_index)
 
     @property
@@ -214,7 +216,7 @@ class OccupancyMetric:
 
     def load_state_dict(self, state: dict) -> None:
         self._check_compatible(int(state["num_classes"]), int(state["future_frames"]),
-                               int(state.get("ignore_index", 255)))
+                               int(state.get("ignore_index", IGNORE_LABEL)))
         conf = torch.as_tensor(state["confusion"])
         if conf.shape != self.confusion.shape:
             raise ValueError(f"confusion shape {tuple(conf.shape)} != {tuple(self.confusion.shape)}")
@@ -226,7 +228,7 @@ class OccupancyMetric:
     @classmethod
     def from_state_dict(cls, state: dict) -> OccupancyMetric:
         metric = cls(int(state["num_classes"]), int(state["future_frames"]),
-                     int(state.get("ignore_index", 255)))
+                     int(state.get("ignore_index", IGNORE_LABEL)))
         metric.load_state_dict(state)
         return metric
 

@@ -23,7 +23,9 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 from matplotlib.ticker import MaxNLocator
 
-IGNORE = 255
+from .data.batch import IGNORE_LABEL
+
+IGNORE = IGNORE_LABEL
 PANEL_INCH = 2.2
 
 # class maps: 0 free, 1 GMO, 2 GSO, 3 ignore (colours match data/synthetic/pictures.py)

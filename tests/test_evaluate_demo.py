@@ -276,3 +276,21 @@ def test_demo_after_training_writes_summary_and_curve(checkpoint, tmp_path, monk
     assert not (tmp_path / "elsewhere").exists()
     assert "demo/curve.png" in [a.path for a in client.list_artifacts(run_id, "demo")]
     assert "verdict: model ~IoU_f" in out.out and "static-world-own-present" in out.out
+
+
+def test_evaluate_a_checkpoint_refuses_what_it_would_drop_and_hears_every_preset_spelling(
+        checkpoint, capsys):
+    """--set model.* / train.* with a checkpoint would be silently ignored (the checkpoint brings
+    its model): refused, naming them; data.* is applied; `--preset=X` counts as given."""
+    rc = main(["evaluate", "--checkpoint", str(checkpoint), "--set", "model.voxel_channels=4",
+               "--set", "data.val_sequences=3", "--set", "train.lr=1"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "model.voxel_channels=4, train.lr=1" in err and "data.val_sequences" not in err
+    assert len(err.strip().splitlines()) == 1
+    scores = []
+    for spelling in ([], ["--preset", "cpu-demo"], ["--preset=cpu-demo"], ["--pre", "cpu-demo"]):
+        assert main(["evaluate", "--checkpoint", str(checkpoint), *spelling, "--limit", "1",
+                     "--json"]) == 0
+        scores.append(json.loads(capsys.readouterr().out)["metrics"])
+    # cpu-demo's world (twice the agents) is scored however --preset is spelled
+    assert scores[1] == scores[2] == scores[3] != scores[0]

@@ -18,7 +18,7 @@ from occprophet.model.attention import (
 )
 from occprophet.model.branch import ForecastBranch
 from occprophet.model.e4a import E4A, make_divisible, make_e4a_factory, padded_size
-from occprophet.model.forecaster import FORECASTER_MODES, Forecaster, dynamic_conv1x1
+from occprophet.model.forecaster import FORECASTER_MODES, Forecaster, dynamic_conv
 from occprophet.model.heads import FlowHead, OccupancyHead
 from occprophet.model.layers import count_parameters
 from occprophet.model.losses import (
@@ -164,7 +164,34 @@ def test_dynamic_conv_equals_per_sample_matmul():
     torch.manual_seed(0)
     w, x = torch.randn(3, 6, 4), torch.randn(3, 4, 2, 3, 2)
     ref = torch.stack([(w[i] @ x[i].reshape(4, -1)).view(6, 2, 3, 2) for i in range(3)])
-    torch.testing.assert_close(dynamic_conv1x1(w, x), ref)
+    torch.testing.assert_close(dynamic_conv(w[..., None, None, None], x), ref)
+
+
+def test_dynamic_conv_with_a_spatial_kernel_is_a_per_sample_conv3d():
+    """forecaster_kernel_size > 1: each sample is convolved with its own (same-padded) kernel."""
+    torch.manual_seed(0)
+    w, x = torch.randn(2, 6, 4, 3, 3, 3), torch.randn(2, 4, 5, 4, 3)
+    ref = torch.cat([torch.nn.functional.conv3d(x[i:i + 1], w[i], padding=1) for i in range(2)])
+    torch.testing.assert_close(dynamic_conv(w, x), ref)
+
+
+@pytest.mark.parametrize("mode", FORECASTER_MODES)
+def test_forecaster_kernel_moves_information_between_voxels(mode):
+    """kernel 1: a voxel's future depends only on its own past; kernel 3: also on its neighbours'.
+    (The conditional modes' global condition reaches every voxel, so it is held fixed here.)"""
+    for k, reaches in ((1, False), (3, True)):
+        torch.manual_seed(0)
+        fc = Forecaster(mode, C, in_frames=2, out_frames=3, kernel_size=k).eval()
+        x = torch.randn(2, 2, C, 5, 5, 3)
+        if mode != "linear":
+            cond = fc.pred_kernel(torch.randn(2, 2 * C)).detach()
+            fc.pred_kernel.register_forward_hook(lambda *_, cond=cond: cond)
+        x.requires_grad_(True)
+        fc(x)[:, :, :, 2, 2, 1].sum().backward()
+        neighbour = x.grad[:, :, :, 1, 2, 1].abs().sum().item()
+        assert (neighbour > 0) == reaches, (mode, k, neighbour)
+    with pytest.raises(ValueError, match="odd"):
+        Forecaster(mode, C, 2, 3, kernel_size=2)
 
 
 def test_conditional_forecaster_by_hand():

@@ -46,6 +46,8 @@ from ..config import Config
 from .rig import surround_rig
 
 SEQUENCE_FRAMES = 7
+#: the occupancy label of voxels that are scored and supervised by no one (also flow's fill)
+IGNORE_LABEL = 255
 IMAGE_MEAN = (0.485, 0.456, 0.406)
 IMAGE_STD = (0.229, 0.224, 0.225)
 CAMERA_KEYS = ("images", "intrinsics", "cam_to_ego", "img_aug")

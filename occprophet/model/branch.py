@@ -37,7 +37,8 @@ class ForecastBranch(nn.Module):
     def __init__(self, in_channels: int, channels: int, in_frames: int, out_frames: int,
                  observer: bool = True, forecaster: str = "conditional", refiner: bool = True,
                  representation_factory: RepresentationFactory | None = None,
-                 checkpoint_stages: frozenset[str] = frozenset()) -> None:
+                 checkpoint_stages: frozenset[str] = frozenset(),
+                 forecaster_kernel_size: int = 1) -> None:
         super().__init__()
         self.checkpoint_stages = frozenset(checkpoint_stages)
         factory = representation_factory or make_e4a_factory(channels)
@@ -45,7 +46,8 @@ class ForecastBranch(nn.Module):
         self.observer = (factory(in_channels, in_frames) if observer
                          else ConvNormAct(in_channels, channels, kernel_size=1, dims=3))
         self.observer_enabled = observer
-        self.forecaster = Forecaster(forecaster, channels, in_frames, out_frames)
+        self.forecaster = Forecaster(forecaster, channels, in_frames, out_frames,
+                                     kernel_size=forecaster_kernel_size)
         self.refiner = factory(channels, in_frames + out_frames) if refiner else None
 
     def forward(self, motion: torch.Tensor) -> torch.Tensor:

@@ -9,6 +9,7 @@ unless ``pretrained`` names a local torchvision state dict: nothing is ever down
 from __future__ import annotations
 
 import os
+from typing import get_args
 
 import torch
 import torch.nn.functional as F
@@ -16,6 +17,7 @@ import torchvision
 from torch import nn
 from torchvision.models.resnet import BasicBlock
 
+from ..config import Backbone
 from .layers import DeformableConv2d, run_checkpointed
 
 _RESNETS = {
@@ -24,7 +26,8 @@ _RESNETS = {
     "r34-dcn-gc": torchvision.models.resnet34,
     "r50": torchvision.models.resnet50,
 }
-BACKBONES = tuple(_RESNETS)
+BACKBONES: tuple[str, ...] = get_args(Backbone)  # the config spells the names
+assert set(_RESNETS) == set(BACKBONES), "config.Backbone and the trunks built here disagree"
 _LEVEL_CHANNELS = {"basic": [64, 128, 256, 512], "bottleneck": [256, 512, 1024, 2048]}
 _LEVEL_STRIDES = (4, 8, 16, 32)
 # state-dict keys our model adds on top of torchvision's (and torchvision keys we drop)

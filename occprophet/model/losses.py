@@ -17,7 +17,9 @@ import torch
 import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
-IGNORE_INDEX = 255
+from ..data.batch import IGNORE_LABEL
+
+IGNORE_INDEX = IGNORE_LABEL
 
 
 def class_weights(num_classes: int, class_weight: float = 5.0,

@@ -52,6 +52,7 @@ class DualBranchPredictor(nn.Module):
         def branch() -> ForecastBranch:
             return ForecastBranch(in_channels, m.voxel_channels, m.past_frames, m.output_frames,
                                   observer=m.observer, forecaster=m.forecaster, refiner=m.refiner,
+                                  forecaster_kernel_size=m.forecaster_kernel_size,
                                   representation_factory=factory,
                                   checkpoint_stages=checkpoint_stages)
 

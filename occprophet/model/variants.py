@@ -9,10 +9,11 @@ the component table are the sweep spec ``tune_spaces/components.yaml``; as overr
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import get_args
 
 from torch import nn
 
-from ..config import ModelConfig
+from ..config import ModelConfig, Representation
 from .e4a import make_e4a_factory
 from .styles import make_bev_factory, make_tpv_factory
 
@@ -22,6 +23,8 @@ REPRESENTATIONS: dict[str, Callable[..., Callable[[int, int], nn.Module]]] = {
     "bev": make_bev_factory,
     "tpv": make_tpv_factory,
 }
+assert set(REPRESENTATIONS) == set(get_args(Representation)), \
+    "config.Representation and the styles built here disagree"
 
 
 def representation_factory(m: ModelConfig, feature_shape: tuple[int, int, int],

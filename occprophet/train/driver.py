@@ -25,7 +25,11 @@ from .run_spec import RUN_ID_KEY, RunSpec
 
 #: quiet, deterministic Ray defaults for our processes (users can override in the environment)
 RAY_ENV_DEFAULTS = {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_USAGE_STATS_ENABLED": "0",
-                    "RAY_TRAIN_ENABLE_PRINT_PATCH": "0"}  # progress lines once, not twice
+                    "RAY_TRAIN_ENABLE_PRINT_PATCH": "0",  # progress lines once, not twice
+                    # Ray Train gives a worker group 60 s to start, then kills and restarts it;
+                    # on a busy 2-core node an attempt takes longer than that, so every retry
+                    # died the same way and a sweep's second trial never trained (issue 20)
+                    "RAY_TRAIN_WORKER_GROUP_START_TIMEOUT_S": "600"}
 
 #: and for a single-node Ray this process starts: no node of it is ever drained, so Ray Train's
 #: preemption watcher (one more actor per run, polling for node drains) has nothing to watch

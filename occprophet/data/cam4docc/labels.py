@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..batch import IGNORE_LABEL
 from ..npz import save_npz
 from .layout import Cam4DOccDataError, lidar_to_global, load_npz, missing
 
@@ -105,7 +106,7 @@ def _seg_classes(values: np.ndarray, path: Path, frame: int) -> np.ndarray:
         raise Cam4DOccDataError(path, f"segmentation frame {frame}: semantic ids in "
                                       f"[{values.min()}, {values.max()}], expected integers 0..255")
     v = values.astype(np.int64)
-    return np.where(v == 255, 255, np.where(v > 0, 1, 0)).astype(np.uint8)
+    return np.where(v == 255, IGNORE_LABEL, np.where(v > 0, 1, 0)).astype(np.uint8)
 
 
 def read_ragged_labels(seg_path: Path | None, flow_path: Path, frames: int,

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from ...config import Config
-from ..batch import IMAGE_MEAN, IMAGE_STD
+from ..batch import IGNORE_LABEL, IMAGE_MEAN, IMAGE_STD
 
 CLASS_COLORS = np.array([[1.0, 1.0, 1.0], [0.85, 0.1, 0.1], [0.45, 0.45, 0.5]], np.float32)
 
@@ -37,7 +37,7 @@ def denormalise(images) -> np.ndarray:
 
 def bev_classes(occ: np.ndarray) -> np.ndarray:
     """(X, Y, Z) labels -> (X, Y) top-down class: GMO over GSO over free (255 shows as free)."""
-    occ = np.where(occ == 255, 0, occ)
+    occ = np.where(occ == IGNORE_LABEL, 0, occ)
     gmo = (occ == 1).any(-1)
     gso = (occ == 2).any(-1)
     return np.where(gmo, 1, np.where(gso, 2, 0)).astype(np.uint8)
