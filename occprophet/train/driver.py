@@ -26,14 +26,19 @@ from .run_spec import RUN_ID_KEY, RunSpec
 #: quiet, deterministic Ray defaults for our processes (users can override in the environment)
 RAY_ENV_DEFAULTS = {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_USAGE_STATS_ENABLED": "0",
                     "RAY_TRAIN_ENABLE_PRINT_PATCH": "0",  # progress lines once, not twice
-                    # Ray Train gives a worker group 60 s to start, then kills and restarts it;
-                    # on a busy 2-core node an attempt takes longer than that, so every retry
-                    # died the same way and a sweep's second trial never trained (issue 20)
+                    # Ray Train gives a worker group 60 s to start (new processes importing torch
+                    # and Ray Train), then kills it and starts over: on a busy 2-core node one
+                    # attempt can take longer than that, and every retry would die the same way
                     "RAY_TRAIN_WORKER_GROUP_START_TIMEOUT_S": "600"}
 
 #: and for a single-node Ray this process starts: no node of it is ever drained, so Ray Train's
-#: preemption watcher (one more actor per run, polling for node drains) has nothing to watch
-EMBEDDED_RAY_ENV_DEFAULTS = {**RAY_ENV_DEFAULTS, "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0"}
+#: preemption watcher (one more actor per run, polling for node drains) has nothing to watch.
+#: Ray starts its workers at nice 15, right beside a dedicated node's raylet but starved on a
+#: shared machine: with two busy processes beside it, a sweep's second trial waited 10+ min for
+#: its worker actors (each getting ~4 % of a core) to finish importing.  On our own single-node
+#: Ray the workers run at the priority of the command that started them.
+EMBEDDED_RAY_ENV_DEFAULTS = {**RAY_ENV_DEFAULTS, "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0",
+                             "RAY_worker_niceness": "0"}
 
 
 def default_run_name(cfg: Config) -> str:
