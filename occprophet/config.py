@@ -279,8 +279,10 @@ class Config(_Strict):
             raise ValueError(
                 f"loss.depth_weight={self.loss.depth_weight:g} supervises the image side's depth, "
                 "which model.input='occupancy' does not build: set loss.depth_weight=0")
-        if self.model.architecture == "ocfnet" and self.model.backbone != "r50":
-            # OCFNet is defined on ResNet50; other backbones would not be the baseline
+        if (self.model.architecture == "ocfnet" and self.model.uses_cameras
+                and self.model.backbone != "r50"):
+            # OCFNet is defined on ResNet50; other backbones would not be the baseline (with
+            # occupancy in there is no image side, so no backbone to speak of)
             raise ValueError("model.architecture='ocfnet' requires model.backbone='r50'")
         return self
 

@@ -83,11 +83,13 @@ def test_no_image_side_is_built_and_profile_reports_what_exists():
 
 
 def test_ocfnet_voxel_part_takes_the_same_input():
-    cfg, model, batch = _model_and_batch({**OCCUPANCY, "model.architecture": "ocfnet",
-                                          "model.backbone": "r50"})
+    # no image side, so OCFNet's ResNet50 requirement does not apply (cpu-smoke's backbone is r18)
+    cfg, model, batch = _model_and_batch({**OCCUPANCY, "model.architecture": "ocfnet"})
     out = _forecast(model, batch)
     assert out["occupancy"].shape == (2, cfg.model.output_frames, 2, *cfg.grid.feature_shape)
     assert "image_encoder" not in dict(model.named_children())
+    with pytest.raises(ConfigError, match="requires model.backbone='r50'"):  # with cameras it does
+        load_config("cpu-smoke", {"model.architecture": "ocfnet"})
 
 
 def test_depth_loss_is_refused_with_the_key_named():
