@@ -35,6 +35,7 @@ from .baselines import BASELINES, run_baseline, static_world
 from .config import Config
 from .data import build_dataset, collate
 from .data.batch import OBSERVED_FRAME_KEYS, observed_occupancy
+from .metric_keys import GMO_KEYS
 from .metrics import PRESENT_SLOT, OccupancyMetric
 
 MODEL = "model"
@@ -43,8 +44,6 @@ FROZEN_PAST = "model-frozen-past"
 MODEL_SOURCES = (MODEL, OWN_PRESENT, FROZEN_PAST)
 #: the baselines of the demo's comparison, in table order
 COMPARED_BASELINES = ("all-free", OWN_PRESENT, "oracle-static-world", "constant-velocity")
-#: summary key -> OccupancyMetric.compute() key (GMO, percent)
-GMO_KEYS = {"iou_c": "iou_c/gmo", "iou_f": "iou_f/gmo", "iou_f_pooled": "iou_f_pooled/gmo"}
 
 
 def _progress_line(done: int, count: int, start: float) -> str:

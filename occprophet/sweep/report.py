@@ -17,10 +17,12 @@ from typing import Any
 
 import yaml
 
+from ..metric_keys import GMO_KEYS, VAL
 from .tags import LABEL_TAG, PARAM_TAG_PREFIX, SEED_TAG, STOPPED_TAG, VARIANT_TAG
 
 #: (column, MLflow key of the child run, kind): final validation values of GMO
-METRICS = (("IoU_c", "val/iou_c/gmo"), ("IoU_f", "val/iou_f/gmo"), ("~IoU_f", "val/iou_f_pooled/gmo"))
+METRICS = tuple((column, VAL + GMO_KEYS[key]) for column, key in
+                (("IoU_c", "iou_c"), ("IoU_f", "iou_f"), ("~IoU_f", "iou_f_pooled")))
 
 
 def _children(client, parent) -> list:

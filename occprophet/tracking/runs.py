@@ -11,6 +11,7 @@ import re
 from collections.abc import Mapping
 from typing import Any
 
+from ..metric_keys import eval_key
 from .errors import TrackingError, first_line
 from .params import flat_config, log_batches, params_to_log
 from .tags import PARENT_TAG, RUN_NAME_TAG, STARTS_TAG, default_tags
@@ -161,4 +162,4 @@ def log_evaluation(uri: str, run_id: str, split: str, metrics: dict) -> None:
     client = MlflowClient(uri)
     for key, value in metrics.items():
         if isinstance(value, float) and value == value:  # NaN (empty class) is not logged
-            client.log_metric(run_id, f"eval/{split}/{key}", value)
+            client.log_metric(run_id, eval_key(split, key), value)

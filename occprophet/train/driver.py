@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from ..config import Config
-from ..metric_keys import SCORE_METRIC
+from ..metric_keys import BEST, SCORE_METRIC, VAL
 from ..tracking import check_tracking, first_line, ray_tags, resolve_tracking_uri
 from .resources import MOCK_GPU, worker_resources
 from .run_spec import RUN_ID_KEY, RunSpec
@@ -181,7 +181,7 @@ def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
         "storage": str(Path(result.path)) if result.path else None,
         "steps": metrics.get("step"),
         "wall_s": round(wall, 1),
-        "metrics": {k: v for k, v in metrics.items() if k.startswith(("val/", "best/"))},
+        "metrics": {k: v for k, v in metrics.items() if k.startswith((VAL, BEST))},
         "latest_checkpoint": result.checkpoint.path if result.checkpoint else None,
         "best_checkpoint": best[0].path if best else None,
         "tracking_uri": spec.tracking_uri,

@@ -26,7 +26,7 @@ from ..config import Config
 from ..data import build_dataset, collate
 from ..data.batch import to_device
 from ..data.sampler import ShardedEpochSampler
-from ..metric_keys import SCORE_METRIC  # noqa: F401 - its old home: callers import it here
+from ..metric_keys import SCORE_METRIC, VAL, VAL_LOSS, VAL_LOSS_OCCUPANCY  # noqa: F401 - SCORE_METRIC: its old home
 from ..metrics import OccupancyMetric
 from ..model import build_model
 from .errors import CheckpointError
@@ -208,9 +208,9 @@ class TrainRunner:
         metric.reduce_()
         if self.world_size > 1:
             dist.all_reduce(loss_sum)
-        values = {f"val/{k}": v for k, v in metric.compute().items()}
-        values["val/loss"] = float(loss_sum[0] / max(loss_sum[2], 1))
-        values["val/loss_occupancy"] = float(loss_sum[1] / max(loss_sum[2], 1))
+        values = {VAL + k: v for k, v in metric.compute().items()}
+        values[VAL_LOSS] = float(loss_sum[0] / max(loss_sum[2], 1))
+        values[VAL_LOSS_OCCUPANCY] = float(loss_sum[1] / max(loss_sum[2], 1))
         return values, example
 
     # --------------------------------------------------------------------------- checkpoints

@@ -20,7 +20,7 @@ import torch
 from ..config import Config
 from ..profiling import peak_memory_mb
 from ..tracking import RunTracker
-from ..metric_keys import SCORE_METRIC
+from ..metric_keys import BEST_SCORE, BEST_STEP, SCORE_METRIC, TRAIN
 from .resources import format_resources
 from .run_spec import RUN_ID_KEY, RunSpec
 from .steps import Stopwatch, TrainRunner
@@ -132,7 +132,7 @@ class WorkerLoop:
                 rates = watch.rates(t.batch_size, self.world_size)
                 done = step - first_step
                 eta = (time.perf_counter() - started) / max(done, 1) * (total - step)
-                metrics = {f"train/{k}": v for k, v in stats.items()}
+                metrics = {TRAIN + k: v for k, v in stats.items()}
                 metrics.update(rates)
                 metrics.update({"epoch": r.state.epoch, "step": step,
                                 "perf/peak_memory_mb": peak_memory_mb(self.device)})
@@ -160,7 +160,7 @@ class WorkerLoop:
                                                   if isinstance(v, float) and v == v}})
         values.update({"step": step, "epoch": r.state.epoch})
         if r.state.best_step >= 0:
-            values.update({"best/score": r.state.best_score, "best/step": r.state.best_step})
+            values.update({BEST_SCORE: r.state.best_score, BEST_STEP: r.state.best_step})
         self._say(f"validation at step {step}: ~IoU_f GMO {score:.2f}  IoU_c "
                   f"{values.get('val/iou_c/gmo', float('nan')):.2f}  IoU_f "
                   f"{values.get('val/iou_f/gmo', float('nan')):.2f}  val loss {values['val/loss']:.4f}")
@@ -176,7 +176,7 @@ class WorkerLoop:
             r.save(tmp, extra_meta={"metrics": {k: v for k, v in values.items()
                                                 if isinstance(v, (int, float))}})
             checkpoint = ray.train.Checkpoint.from_directory(tmp) if self.rank == 0 else None
-            self._report({**{f"train/{k}": v for k, v in stats.items()}, **values},
+            self._report({**{TRAIN + k: v for k, v in stats.items()}, **values},
                          checkpoint=checkpoint, checkpoint_dir_name=f"checkpoint_step={step:07d}")
 
     def _report(self, metrics: dict[str, Any], **kwargs: Any) -> None:
