@@ -13,7 +13,9 @@
   A password may also come from ``PGPASSWORD`` or ``~/.pgpass`` (libpq reads them).
 * the **artifact store** at ``--artifacts-destination`` (a directory, made absolute, or
   ``s3://bucket/prefix``), served through the server (``--serve-artifacts``): clients need
-  neither a shared filesystem nor cloud credentials, only the tracking URI.
+  neither a shared filesystem nor cloud credentials, only the tracking URI.  A bucket is tried
+  before the server starts (boto3 installed, bucket, credentials, endpoint: one write, see
+  :func:`occprophet.storage.check_storage`); the server reads the standard AWS environment.
 * a loopback bind (``127.0.0.1``) by default.  ``--host 0.0.0.0`` exposes it to the network;
   MLflow's security middleware then still only accepts localhost / private-IP Host headers.
 
@@ -49,6 +51,7 @@ import urllib.error
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .storage import check_storage
 from .tracking import (TrackingError, check_tracking, first_line, mlflow_ui_command,
                        resolve_tracking_uri, sqlite_path)
 from .tracking.uri import auth_headers, http_get, is_http
@@ -260,6 +263,13 @@ def _artifacts(destination: str | Path) -> str:
 
 
 def _prepare_artifacts(destination: str) -> None:
+    """Refuse a destination the server could not write: every upload would answer 500 while
+    ``/health`` says OK, and a training run would only log a warning."""
+    if destination.startswith("s3://"):
+        if importlib.util.find_spec("boto3") is None:  # MLflow's S3 artifact store is boto3
+            raise TrackingError(f"--artifacts-destination {destination}: the MLflow server needs "
+                                "boto3 for an S3 artifact store (pip install boto3)")
+        check_storage(destination, "--artifacts-destination")
     if "://" in destination or destination.startswith("file:"):
         return
     path = Path(destination)

@@ -225,11 +225,23 @@ def figure(table: dict[str, Any]):
 
 def publish_table(table: dict[str, Any], directory: str | Path, client=None,
                   run_id: str | None = None) -> dict[str, str]:
-    """Write ``table.md|csv|png`` to ``directory`` (and, given an MlflowClient and the parent
-    run id, to that run's ``table/``)."""
+    """Write ``table.md|csv|png`` to ``directory``, a local path or a storage URI (and, given an
+    MlflowClient and the parent run id, to that run's ``table/``); returns where each went."""
+    import tempfile
+
+    from ..storage import is_uri, join, upload_directory
+
+    if not is_uri(directory):
+        return _write_table(table, Path(directory), client, run_id)
+    with tempfile.TemporaryDirectory(prefix="occprophet-table-") as tmp:
+        written = _write_table(table, Path(tmp), client, run_id)
+        upload_directory(tmp, str(directory))
+    return {k: join(str(directory), Path(v).name) for k, v in written.items()}
+
+
+def _write_table(table: dict[str, Any], directory: Path, client, run_id: str | None) -> dict[str, str]:
     import matplotlib.pyplot as plt
 
-    directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     paths = {"markdown": directory / "table.md", "csv": directory / "table.csv",
              "plot": directory / "table.png"}

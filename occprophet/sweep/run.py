@@ -24,6 +24,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from ..storage import check_storage, join, list_names, read_text, resolve_storage
 from ..tracking import PARENT_TAG, RunTracker, check_tracking, find_runs, resolve_tracking_uri
 from ..train.preflight import check_data
 from ..train.resources import MOCK_GPU, format_resources, worker_resources
@@ -217,9 +218,9 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
     for cfg in _variant_configs(plan):  # on the driver, before Ray starts
         check_data(cfg)
     check_tracking(uri)
-    storage = str(Path(settings.storage).expanduser().resolve()) if "://" not in settings.storage \
-        else settings.storage
-    experiment_dir = f"{storage}/{name}"
+    check_storage(settings.storage)  # a bucket's credentials and endpoint too, before Ray starts
+    storage = resolve_storage(settings.storage)
+    experiment_dir = join(storage, name)
     restorable = tune.Tuner.can_restore(experiment_dir)
     if restorable and not settings.resume:
         raise SweepSpecError(
@@ -235,7 +236,7 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
         "cpus_per_worker": settings.cpus_per_worker or res.cpus_per_worker,
         "gpus_per_worker": res.gpus_per_worker if settings.gpus_per_worker is None
         else settings.gpus_per_worker,
-        "storage": f"{experiment_dir}/train_runs", "tracking_uri": uri})
+        "storage": join(experiment_dir, "train_runs"), "tracking_uri": uri})
     experiment = run.experiment
     need = trial_resources(run, res.driver_cpus)
     combos = len(plan.trial_variants) * len(plan.trial_seeds) if spec.is_grid else plan.num_samples
@@ -309,12 +310,15 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
 
 
 def _trial_states(experiment_dir: str) -> dict[str, str]:
-    """Tune trial id -> status, read from the experiment state Tune saved."""
+    """Tune trial id -> status, read from the experiment state Tune saved (locally or in a
+    bucket)."""
     import json
 
     states: dict[str, str] = {}
-    for path in sorted(Path(experiment_dir).glob("experiment_state-*.json"))[-1:]:
-        data = json.loads(path.read_text())
+    saved = [n for n in list_names(experiment_dir)
+             if n.startswith("experiment_state-") and n.endswith(".json")]
+    for name in saved[-1:]:
+        data = json.loads(read_text(join(experiment_dir, name)))
         for entry in data.get("trial_data", []):
             trial = json.loads(entry[0]) if isinstance(entry, list) else entry
             states[str(trial.get("trial_id"))] = str(trial.get("status"))

@@ -19,9 +19,10 @@ from typing import Any
 
 from ..config import Config
 from ..metric_keys import SCORE_METRIC
+from ..storage import check_storage, join, resolve_storage
 from ..tracking import check_tracking, first_line, ray_tags, resolve_tracking_uri
 from .resources import MOCK_GPU, worker_resources
-from .run_spec import RUN_ID_KEY, RunSpec
+from .run_spec import RUN_ID_KEY, TRACKING_ERROR_KEY, RunSpec
 
 #: quiet, deterministic Ray defaults for our processes (users can override in the environment)
 RAY_ENV_DEFAULTS = {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_USAGE_STATS_ENABLED": "0",
@@ -121,7 +122,7 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None,
     from .worker import train_loop_per_worker
 
     name = spec.name or default_run_name(cfg)
-    storage = str(Path(spec.storage).expanduser().resolve()) if "://" not in spec.storage else spec.storage
+    storage = resolve_storage(spec.storage)
     # the tracking URI travels in the spec only: the workers use exactly the driver's store
     loop_config = {"cfg": cfg.model_dump(mode="json"),
                    "run": spec.model_copy(update={"name": name, "storage": storage}).model_dump()}
@@ -152,6 +153,7 @@ def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
 
     check_data(cfg)  # on the driver, not in every worker after Ray started
     check_tracking(spec.tracking_uri)  # fail now, not after an hour of training
+    check_storage(spec.storage)  # a bucket's credentials and endpoint too, before Ray starts
     from .failures import fit  # Ray and the model: imported once the checks passed
     init_ray(spec.address, mock_gpus=math.ceil(spec.workers * spec.gpus_per_worker) if spec.mock_gpu else 0)
     # the driver's Ray tags: the workers cannot see the job submission id
@@ -171,18 +173,27 @@ def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
         except Exception as err:  # noqa: BLE001 - the trained checkpoints still get their summary
             print(f"warning: MLflow run {spec.name!r} not looked up in {spec.tracking_uri}: "
                   f"{type(err).__name__}: {first_line(err)}", file=sys.stderr, flush=True)
+    # Ray's paths are inside its filesystem (a bucket's lose the scheme): name them from the
+    # storage the user gave, so every printed path can be pasted into another command
+    run_dir = join(resolve_storage(spec.storage), spec.name)
     return {
         "name": spec.name,
-        "storage": str(Path(result.path)) if result.path else None,
+        "storage": run_dir if result.path else None,
         "steps": metrics.get("step"),
         "wall_s": round(wall, 1),
         "metrics": {k: v for k, v in metrics.items() if k.startswith(("val/", "best/"))},
-        "latest_checkpoint": result.checkpoint.path if result.checkpoint else None,
-        "best_checkpoint": best[0].path if best else None,
+        "latest_checkpoint": _checkpoint_uri(run_dir, result.checkpoint),
+        "best_checkpoint": _checkpoint_uri(run_dir, best[0] if best else None),
         "tracking_uri": spec.tracking_uri,
         "mlflow_run_id": run_id,
+        "tracking_error": metrics.get(TRACKING_ERROR_KEY),
         "error": repr(result.error) if result.error else None,
     }
+
+
+def _checkpoint_uri(run_dir: str, checkpoint) -> str | None:
+    """A Ray checkpoint of the run as a path or URI under ``run_dir``."""
+    return join(run_dir, Path(checkpoint.path).name) if checkpoint is not None else None
 
 
 def format_summary(summary: dict[str, Any]) -> str:
@@ -202,4 +213,8 @@ def format_summary(summary: dict[str, Any]) -> str:
         f"  MLflow       {summary['tracking_uri']}  run {summary.get('mlflow_run_id')}",
         f"  dashboard    occprophet mlflow-ui --mlflow-uri {summary['tracking_uri']}",
     ]
+    if summary.get("tracking_error"):  # training went on; what the run lacks must not go unseen
+        lines.append(f"  NOT TRACKED  MLflow logging failed in {summary['tracking_error']}; later "
+                     "metrics, pictures and the best_checkpoint artifact are missing from the run "
+                     "(the checkpoints above are complete)")
     return "\n".join(lines)

@@ -13,6 +13,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 #: the report key in which rank 0 hands the driver the id of the MLflow run it tracks
 RUN_ID_KEY = "mlflow_run_id"
+#: and why its tracking degraded, once it has (the driver's summary says so)
+TRACKING_ERROR_KEY = "mlflow_tracking_error"
 
 
 class RunSpec(BaseModel):

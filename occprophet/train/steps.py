@@ -29,6 +29,7 @@ from ..data.sampler import ShardedEpochSampler
 from ..metric_keys import SCORE_METRIC  # noqa: F401 - its old home: callers import it here
 from ..metrics import OccupancyMetric
 from ..model import build_model
+from ..storage import local_copy
 from .errors import CheckpointError
 from .optim import build_optimizer, build_scheduler, class_weight_at
 
@@ -319,8 +320,16 @@ def read_checkpoint(directory: str | Path, cfg: Config | None = None,
 
 
 def load_model(directory: str | Path, device: str | torch.device = "cpu"):
-    """(model in eval mode, its Config, meta) from a full or weights-only checkpoint."""
-    meta, state = read_checkpoint(directory)
+    """(model in eval mode, its Config, meta) from a full or weights-only checkpoint: a local
+    directory or a storage URI (``s3://bucket/run/checkpoint_step=N``, downloaded first)."""
+    with local_copy(directory) as local:
+        try:
+            meta, state = read_checkpoint(local)
+        except CheckpointError as err:
+            if local == Path(directory):
+                raise
+            # a download: name what the user gave, not the temporary directory
+            raise CheckpointError(str(err).replace(str(local), str(directory))) from None
     cfg = Config.model_validate(meta["config"])
     model = build_model(cfg)
     try:

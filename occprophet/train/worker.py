@@ -22,7 +22,7 @@ from ..profiling import peak_memory_mb
 from ..tracking import RunTracker
 from ..metric_keys import SCORE_METRIC
 from .resources import format_resources
-from .run_spec import RUN_ID_KEY, RunSpec
+from .run_spec import RUN_ID_KEY, TRACKING_ERROR_KEY, RunSpec
 from .steps import Stopwatch, TrainRunner
 
 
@@ -180,9 +180,12 @@ class WorkerLoop:
                          checkpoint=checkpoint, checkpoint_dir_name=f"checkpoint_step={step:07d}")
 
     def _report(self, metrics: dict[str, Any], **kwargs: Any) -> None:
-        """``ray.train.report``; rank 0 adds the id of its MLflow run (the driver's summary)."""
+        """``ray.train.report``; rank 0 adds the id of its MLflow run and, once tracking has
+        degraded, why (the driver's summary)."""
         if self.tracker is not None:
             metrics = {**metrics, RUN_ID_KEY: self.tracker.run_id}
+            if not self.tracker.healthy:
+                metrics[TRACKING_ERROR_KEY] = self.tracker.error
         ray.train.report(metrics, **kwargs)
 
     def _log_example(self, example: dict, step: int) -> None:
