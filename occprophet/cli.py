@@ -128,7 +128,7 @@ def _add_run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--placement-strategy", default="PACK",
                    choices=["PACK", "SPREAD", "STRICT_PACK", "STRICT_SPREAD"],
                    help="how the workers spread over nodes (STRICT_SPREAD: one per node)")
-    p.add_argument("--storage", default="outputs/ray", help="checkpoint root (shared by all nodes)")
+    p.add_argument("--storage", default="outputs/ray", help="checkpoint root: shared dir or s3://bucket/prefix")
     p.add_argument("--name", default=None, help="run name; same storage + name resumes")
     p.add_argument("--mlflow-uri", default=None, help=MLFLOW_URI_HELP)
     p.add_argument("--experiment", default="occprophet", help="MLflow experiment")
@@ -368,7 +368,7 @@ def build_parser() -> argparse.ArgumentParser:
                  "preset cpu-demo)")
     add_config_args(p, default="cpu-demo")
     source = p.add_mutually_exclusive_group()
-    source.add_argument("--checkpoint", help="checkpoint directory (full or weights-only)")
+    source.add_argument("--checkpoint", help="checkpoint directory or URI (s3://..., full or weights-only)")
     source.add_argument("--run-id", help="MLflow run id: evaluates its best_checkpoint artifact")
     p.add_argument("--baseline", default=None, help="all-free, static-world, oracle-static-world, "
                    "constant-velocity; static-world alone is oracle-static-world (the ground-truth "

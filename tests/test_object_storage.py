@@ -207,26 +207,37 @@ def _evaluate(capsys, *args: str) -> dict:
     return json.loads(capsys.readouterr().out)
 
 
-def test_evaluate_a_bucket_checkpoint_and_the_servers_artifact(trained, server, capsys):
-    """The printed checkpoint URI pasted into evaluate; the same weights through the server
-    (a client with only the tracking URI) score the same as the validation during training."""
-    from_bucket = _evaluate(capsys, "--checkpoint", trained["best_checkpoint"])
-    assert from_bucket["source"] == "model" and from_bucket["sequences"] == 1
-    assert from_bucket["metrics"]["iou_f_pooled/gmo"] == pytest.approx(trained["metrics"][SCORE], rel=1e-5)
-    from_server = _evaluate(capsys, "--run-id", trained["mlflow_run_id"], "--mlflow-uri", server)
-    assert from_server["metrics"] == pytest.approx(from_bucket["metrics"], rel=1e-5)
+def test_evaluate_the_printed_bucket_checkpoint(trained, capsys):
+    """The checkpoint URI the summary printed, pasted into evaluate, scores what the validation
+    during training scored."""
+    capsys.readouterr()
+    assert main(["evaluate", "--checkpoint", trained["best_checkpoint"], "--json"]) == 0, \
+        capsys.readouterr().err[-2000:]
+    result = json.loads(capsys.readouterr().out)
+    assert result["source"] == "model" and result["sequences"] == 1
+    assert result["metrics"]["iou_f_pooled/gmo"] == pytest.approx(trained["metrics"][SCORE], rel=1e-5)
 
 
 def test_the_servers_artifacts_live_in_the_bucket(trained, server, tmp_path):
+    """A client with only the tracking URI downloads the pictures and the best checkpoint (the
+    bucket's weights); the server keeps them in s3://art/mlflow."""
+    import torch
+
+    from occprophet.train.steps import load_model
+
     client, run_id = MlflowClient(server), trained["mlflow_run_id"]
     assert client.get_run(run_id).info.artifact_uri.startswith("mlflow-artifacts:")
     pictures = [a.path for a in client.list_artifacts(run_id, "forecasts")]
     assert pictures == ["forecasts/step_0000002.png"]
     picture = Path(client.download_artifacts(run_id, pictures[0], str(tmp_path)))
     assert picture.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    stored = _keys("art", "mlflow/")
+    served = load_model(client.download_artifacts(run_id, "best_checkpoint", str(tmp_path)))[0]
+    stored = load_model(trained["best_checkpoint"])[0]
+    assert all(torch.equal(a, b) for a, b in zip(served.state_dict().values(),
+                                                 stored.state_dict().values()))
+    keys = _keys("art", "mlflow/")
     for name in ("forecasts/step_0000002.png", "best_checkpoint/weights.pt", "config.yaml"):
-        assert any(k.endswith(f"/{run_id}/artifacts/{name}") for k in stored), (name, stored)
+        assert any(k.endswith(f"/{run_id}/artifacts/{name}") for k in keys), (name, keys)
 
 
 # ----------------------------------------------------------------------------- a sweep
