@@ -262,7 +262,9 @@ def format_sweep_summary(summary: dict[str, Any]) -> str:
              f"sweep {summary['name']}: {summary['status']}, {summary['trials']} trial(s) in "
              f"{summary['wall_s']} s; table {summary['files'].get('markdown')}; MLflow parent run "
              f"{summary['parent_run_id']} ({summary['tracking_uri']})"]
-    return "\n".join(lines + [f"  trial error: {error}" for error in summary["errors"]])
+    return "\n".join(lines + [f"  trial error: {error}" for error in summary["errors"]]
+                     + [f"  NOT TRACKED (MLflow logging failed; later metrics, pictures and "
+                        f"artifacts missing): {where}" for where in summary.get("untracked", [])])
 
 
 # ------------------------------------------------------------- a plan, before it runs

@@ -29,6 +29,7 @@ from ..tracking import PARENT_TAG, RunTracker, check_tracking, find_runs, resolv
 from ..train.preflight import check_data
 from ..train.resources import MOCK_GPU, format_resources, worker_resources
 from ..train.driver import RunSpec, build_trainer, init_ray, worker_env
+from ..train.run_spec import TRACKING_ERROR_KEY
 from .report import build_table, publish_table
 from .spec import SweepPlan, SweepSpecError
 from .tags import LABEL_TAG, PARAM_TAG_PREFIX, ROLE_TAG, SEED_TAG, STOPPED_TAG, SWEEP_TAG, VARIANT_TAG
@@ -299,14 +300,23 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
         written = publish_table(table, experiment_dir, tracker.client, tracker.run_id)
         tracker.log_metrics({"sweep/wall_s": wall}, step=0)
         tracker.end(status)
-    errors = [f"{r.path}: {type(r.error).__name__}: {str(r.error).splitlines()[0] if str(r.error) else ''}"
+    errors = [f"{_trial_dir(experiment_dir, r)}: {type(r.error).__name__}: {str(r.error).splitlines()[0] if str(r.error) else ''}"
               for r in results if r.error is not None]
+    untracked = [f"{_trial_dir(experiment_dir, r)}: {r.metrics[TRACKING_ERROR_KEY]}" for r in results
+                 if (r.metrics or {}).get(TRACKING_ERROR_KEY)]
+    if not tracker.healthy:
+        untracked.insert(0, f"sweep parent run: {tracker.error}")
     if status == "KILLED":
         _say(f"interrupted with {len(unfinished)} unfinished trial(s); continue with the same "
              "command plus --resume")
     return {"name": name, "status": status, "storage": experiment_dir, "wall_s": round(wall, 1),
-            "trials": len(results), "errors": errors, "tracking_uri": uri,
+            "trials": len(results), "errors": errors, "untracked": untracked, "tracking_uri": uri,
             "parent_run_id": tracker.run_id, "table": table, "files": written}
+
+
+def _trial_dir(experiment_dir: str, result) -> str:
+    """A Tune trial's directory with the storage's scheme (Tune's ``result.path`` lost it)."""
+    return join(experiment_dir, Path(result.path).name)
 
 
 def _trial_states(experiment_dir: str) -> dict[str, str]:
