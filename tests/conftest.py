@@ -7,7 +7,8 @@ import torch
 #: ones start first and the short ones fill in at the end.  Every run prints its slowest tests
 #: (``--durations``); update the order when they change.
 SLOWEST_FIRST = ["test_sweep.py", "test_train_ray.py", "test_learning.py", "test_multinode.py",
-                 "test_jobs.py", "test_mlflow_server.py", "test_profiling.py", "test_prepare.py"]
+                 "test_object_storage.py", "test_jobs.py", "test_mlflow_server.py",
+                 "test_profiling.py", "test_prepare.py"]
 
 
 def pytest_configure(config):
