@@ -61,7 +61,7 @@ def _endpoint() -> str:
     return configured or "the default AWS endpoint"
 
 
-def _explain(what: str, uri: str, err: OSError) -> StorageError:
+def _explain(what: str, uri: str, err: Exception) -> StorageError:
     """One line for an object-store failure: which of the usual causes, then pyarrow's words."""
     text = " ".join(str(err).split())
     if "NETWORK_CONNECTION" in text or "curlCode" in text:
@@ -70,7 +70,7 @@ def _explain(what: str, uri: str, err: OSError) -> StorageError:
                                        "SIGNATURE_DOES_NOT_MATCH", "403")):
         cause = "the credentials were rejected (AWS_ACCESS_KEY_ID / AWS_PROFILE)"
     else:
-        cause = text.split(". Detail:")[0]
+        cause = text
     return StorageError(f"{what} {uri}: {cause}")
 
 
@@ -161,8 +161,11 @@ def upload_directory(local: str | Path, location: str) -> None:
     import pyarrow.fs
 
     fs, path = _open(location, "upload to")
-    pyarrow.fs.copy_files(str(local), path, source_filesystem=pyarrow.fs.LocalFileSystem(),
-                          destination_filesystem=fs)
+    try:
+        pyarrow.fs.copy_files(str(local), path, source_filesystem=pyarrow.fs.LocalFileSystem(),
+                              destination_filesystem=fs)
+    except OSError as err:
+        raise _explain("upload to", location, err) from None
 
 
 def list_names(location: str) -> list[str]:

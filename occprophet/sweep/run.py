@@ -300,10 +300,11 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
         written = publish_table(table, experiment_dir, tracker.client, tracker.run_id)
         tracker.log_metrics({"sweep/wall_s": wall}, step=0)
         tracker.end(status)
-    errors = [f"{_trial_dir(experiment_dir, r)}: {type(r.error).__name__}: {str(r.error).splitlines()[0] if str(r.error) else ''}"
+    errors = [f"{_trial_dir(experiment_dir, r)}: {type(r.error).__name__}: "
+              f"{str(r.error).splitlines()[0] if str(r.error) else ''}"
               for r in results if r.error is not None]
-    untracked = [f"{_trial_dir(experiment_dir, r)}: {r.metrics[TRACKING_ERROR_KEY]}" for r in results
-                 if (r.metrics or {}).get(TRACKING_ERROR_KEY)]
+    untracked = [f"{_trial_dir(experiment_dir, r)}: {r.metrics[TRACKING_ERROR_KEY]}"
+                 for r in results if (r.metrics or {}).get(TRACKING_ERROR_KEY)]
     if not tracker.healthy:
         untracked.insert(0, f"sweep parent run: {tracker.error}")
     if status == "KILLED":
