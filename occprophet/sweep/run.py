@@ -24,10 +24,12 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from ..storage import check_storage, join, list_names, read_text, resolve_storage
 from ..tracking import PARENT_TAG, RunTracker, check_tracking, find_runs, resolve_tracking_uri
 from ..train.preflight import check_data
 from ..train.resources import MOCK_GPU, format_resources, worker_resources
 from ..train.driver import RunSpec, build_trainer, init_ray, worker_env
+from ..train.run_spec import TRACKING_ERROR_KEY
 from .report import build_table, publish_table
 from .spec import SweepPlan, SweepSpecError
 from .tags import LABEL_TAG, PARAM_TAG_PREFIX, ROLE_TAG, SEED_TAG, STOPPED_TAG, SWEEP_TAG, VARIANT_TAG
@@ -217,9 +219,9 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
     for cfg in _variant_configs(plan):  # on the driver, before Ray starts
         check_data(cfg)
     check_tracking(uri)
-    storage = str(Path(settings.storage).expanduser().resolve()) if "://" not in settings.storage \
-        else settings.storage
-    experiment_dir = f"{storage}/{name}"
+    check_storage(settings.storage)  # a bucket's credentials and endpoint too, before Ray starts
+    storage = resolve_storage(settings.storage)
+    experiment_dir = join(storage, name)
     restorable = tune.Tuner.can_restore(experiment_dir)
     if restorable and not settings.resume:
         raise SweepSpecError(
@@ -235,7 +237,7 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
         "cpus_per_worker": settings.cpus_per_worker or res.cpus_per_worker,
         "gpus_per_worker": res.gpus_per_worker if settings.gpus_per_worker is None
         else settings.gpus_per_worker,
-        "storage": f"{experiment_dir}/train_runs", "tracking_uri": uri})
+        "storage": join(experiment_dir, "train_runs"), "tracking_uri": uri})
     experiment = run.experiment
     need = trial_resources(run, res.driver_cpus)
     combos = len(plan.trial_variants) * len(plan.trial_seeds) if spec.is_grid else plan.num_samples
@@ -298,23 +300,36 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
         written = publish_table(table, experiment_dir, tracker.client, tracker.run_id)
         tracker.log_metrics({"sweep/wall_s": wall}, step=0)
         tracker.end(status)
-    errors = [f"{r.path}: {type(r.error).__name__}: {str(r.error).splitlines()[0] if str(r.error) else ''}"
+    errors = [f"{_trial_dir(experiment_dir, r)}: {type(r.error).__name__}: "
+              f"{str(r.error).splitlines()[0] if str(r.error) else ''}"
               for r in results if r.error is not None]
+    untracked = [f"{_trial_dir(experiment_dir, r)}: {r.metrics[TRACKING_ERROR_KEY]}"
+                 for r in results if (r.metrics or {}).get(TRACKING_ERROR_KEY)]
+    if not tracker.healthy:
+        untracked.insert(0, f"sweep parent run: {tracker.error}")
     if status == "KILLED":
         _say(f"interrupted with {len(unfinished)} unfinished trial(s); continue with the same "
              "command plus --resume")
     return {"name": name, "status": status, "storage": experiment_dir, "wall_s": round(wall, 1),
-            "trials": len(results), "errors": errors, "tracking_uri": uri,
+            "trials": len(results), "errors": errors, "untracked": untracked, "tracking_uri": uri,
             "parent_run_id": tracker.run_id, "table": table, "files": written}
 
 
+def _trial_dir(experiment_dir: str, result) -> str:
+    """A Tune trial's directory with the storage's scheme (Tune's ``result.path`` lost it)."""
+    return join(experiment_dir, Path(result.path).name)
+
+
 def _trial_states(experiment_dir: str) -> dict[str, str]:
-    """Tune trial id -> status, read from the experiment state Tune saved."""
+    """Tune trial id -> status, read from the experiment state Tune saved (locally or in a
+    bucket)."""
     import json
 
     states: dict[str, str] = {}
-    for path in sorted(Path(experiment_dir).glob("experiment_state-*.json"))[-1:]:
-        data = json.loads(path.read_text())
+    saved = [n for n in list_names(experiment_dir)
+             if n.startswith("experiment_state-") and n.endswith(".json")]
+    for name in saved[-1:]:
+        data = json.loads(read_text(join(experiment_dir, name)))
         for entry in data.get("trial_data", []):
             trial = json.loads(entry[0]) if isinstance(entry, list) else entry
             states[str(trial.get("trial_id"))] = str(trial.get("status"))
