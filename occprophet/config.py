@@ -114,6 +114,11 @@ class LossConfig(_Strict):
     depth_weight: float = Field(0.0, ge=0)
 
 
+def depth_bin_count(start: float, stop: float, step: float) -> int:
+    """Depth bins start, start+step, ... below stop (paper 2.0 ... 57.5 by 0.5: 112)."""
+    return int(math.floor((stop - start) / step + 1e-6))
+
+
 class ModelConfig(_Strict):
     architecture: Architecture = "occprophet"
     # "cameras": the paper (images -> lift -> F_motion); "occupancy": F_motion is each feature
@@ -179,7 +184,7 @@ class ModelConfig(_Strict):
 
     @property
     def depth_bins(self) -> int:
-        return int(math.floor((self.depth_stop - self.depth_start) / self.depth_step + 1e-6))
+        return depth_bin_count(self.depth_start, self.depth_stop, self.depth_step)
 
     @model_validator(mode="after")
     def _consistent(self) -> ModelConfig:

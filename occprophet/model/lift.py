@@ -7,7 +7,6 @@ the whole lift runs on CPU, GPU and the ``meta`` device (for FLOP counting).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 import torch
@@ -15,6 +14,7 @@ import torch.nn.functional as F
 from torch import nn
 from torchvision.models.resnet import BasicBlock
 
+from occprophet.config import depth_bin_count
 from occprophet.geometry import frustum_points
 from occprophet.model.layers import ConvNormAct, DeformableConv2d, checkpoint_call, run_checkpointed
 
@@ -170,8 +170,7 @@ class LiftSplat(nn.Module):
         grid_shape: Sequence[int],
     ) -> None:
         super().__init__()
-        # bins start, start+step, ... below stop (paper 2.0 ... 57.5 = 112); same count as the config
-        depth_bins = int(math.floor((depth_stop - depth_start) / depth_step + 1e-6))
+        depth_bins = depth_bin_count(depth_start, depth_stop, depth_step)
         if depth_bins < 1:
             raise ValueError(f"no depth bins in [{depth_start}, {depth_stop}) with step {depth_step}")
         self.register_buffer(
