@@ -34,9 +34,9 @@ import torch
 from .baselines import BASELINES, run_baseline, static_world
 from .config import Config
 from .data import build_dataset, collate
-from .data.batch import OBSERVED_FRAME_KEYS, observed_occupancy
+from .data.batch import OBSERVED_FRAME_KEYS, observed_occupancy, to_device
 from .metric_keys import GMO_KEYS
-from .metrics import PRESENT_SLOT, OccupancyMetric
+from .metrics import PRESENT_SLOT, OccupancyMetric, predicted_labels
 
 MODEL = "model"
 OWN_PRESENT = "static-world-own-present"
@@ -92,13 +92,12 @@ def score_sources(cfg: Config, sources: Sequence[str], split: str = "val", *, mo
                 batch = collate([dataset[index]])
                 target = batch["occupancy"]
                 if needs_model:
-                    on_device = {k: (v.to(device) if torch.is_tensor(v) else v) for k, v in batch.items()}
+                    on_device = to_device(batch, device)
                 if MODEL in metrics or OWN_PRESENT in metrics:
                     logits = model(on_device)["occupancy"]
                     if MODEL in metrics:
                         metrics[MODEL].update_logits(logits, on_device["occupancy"])
                     if OWN_PRESENT in metrics:
-                        from .train.steps import predicted_labels
                         present = predicted_labels(logits[0, PRESENT_SLOT:PRESENT_SLOT + 1],
                                                    target.shape[-3:])
                         metrics[OWN_PRESENT].update_labels(static_world(present, cfg), target)

@@ -45,6 +45,23 @@ import torch.nn.functional as F
 
 from .data.batch import IGNORE_LABEL
 
+def slot_labels(logits: torch.Tensor, label_shape: tuple[int, ...]) -> torch.Tensor:
+    """One slot's logits (B, K, x, y, z) -> labels (B, X, Y, Z) (int64, on the logits' device):
+    float32, trilinear upsampling to the label grid (``align_corners=False``; skipped when
+    already at label size), argmax over K (ties to the lower class, as ``torch.argmax``)."""
+    slot = logits.float()
+    if tuple(slot.shape[2:]) != tuple(label_shape):
+        slot = F.interpolate(slot, size=tuple(label_shape), mode="trilinear", align_corners=False)
+    return slot.argmax(dim=1)
+
+
+def predicted_labels(logits: torch.Tensor, label_shape: tuple[int, int, int]) -> torch.Tensor:
+    """(T', K, x, y, z) feature-grid logits of one sample -> (T', X, Y, Z) uint8 labels on the
+    CPU (pictures, static-world baselines), one slot at a time as the metric scores them."""
+    return torch.stack([slot_labels(slot[None], label_shape)[0].to(torch.uint8).cpu()
+                        for slot in logits])
+
+
 CLASS_NAMES: dict[int, tuple[str, ...]] = {2: ("gmo",), 3: ("gmo", "gso")}
 PRESENT_SLOT = 1  # slot 0 is t-1, slot 1 the present, slots 2.. the future
 
@@ -183,11 +200,7 @@ class OccupancyMetric:
         size = tuple(targets.shape[2:])
         per_slot = []
         for t in range(self.output_frames):
-            slot = logits[:, t].float()
-            if tuple(slot.shape[2:]) != size:
-                slot = F.interpolate(slot, size=size, mode="trilinear", align_corners=False)
-            pred = slot.argmax(dim=1)
-            del slot
+            pred = slot_labels(logits[:, t], size)
             per_slot.append(confusion_matrix(pred, targets[:, t].to(pred.device),
                                              self.num_classes, self.ignore_index))
         self._add(per_slot, logits.shape[0])

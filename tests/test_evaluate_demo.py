@@ -17,7 +17,8 @@ from occprophet.evaluate import (COMPARED_BASELINES, compare_with_baselines, eva
                                  format_comparison, freeze_past, save_summary, score_sources,
                                  verdict)
 from occprophet.metrics import OccupancyMetric
-from occprophet.train.steps import TrainRunner, load_model, predicted_labels
+from occprophet.metrics import predicted_labels
+from occprophet.train.steps import TrainRunner, load_model
 
 GMO3 = ("iou_c", "iou_f", "iou_f_pooled")
 

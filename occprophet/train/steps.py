@@ -20,14 +20,13 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
-import torch.nn.functional as F
 
 from ..config import Config
 from ..data import build_dataset, collate
 from ..data.batch import to_device
 from ..data.sampler import ShardedEpochSampler
 from ..metric_keys import SCORE_METRIC, VAL, VAL_LOSS, VAL_LOSS_OCCUPANCY  # noqa: F401 - SCORE_METRIC: its old home
-from ..metrics import OccupancyMetric
+from ..metrics import OccupancyMetric, predicted_labels
 from ..model import build_model
 from ..storage import local_copy
 from .errors import CheckpointError
@@ -337,16 +336,6 @@ def load_model(directory: str | Path, device: str | torch.device = "cpu"):
     except RuntimeError as err:
         raise CheckpointError(f"checkpoint {directory}: weights do not fit the model: {err}") from err
     return model.to(device).eval(), cfg, meta
-
-
-def predicted_labels(logits: torch.Tensor, label_shape: tuple[int, int, int]) -> torch.Tensor:
-    """(T', K, x, y, z) feature-grid logits -> (T', X, Y, Z) uint8 labels, one slot at a time."""
-    slots = []
-    for slot in logits:
-        up = F.interpolate(slot[None].float(), size=tuple(label_shape), mode="trilinear",
-                           align_corners=False)
-        slots.append(up[0].argmax(0).to(torch.uint8).cpu())
-    return torch.stack(slots)
 
 
 class Stopwatch:
