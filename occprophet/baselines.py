@@ -20,7 +20,7 @@ New baselines register with :func:`register_baseline` (signature ``fn(batch, cfg
 
 from __future__ import annotations
 
-from typing import Any, Callable, Iterable
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -114,12 +114,3 @@ def run_baseline(name: str, batch: dict, cfg: Config, **kwargs: Any) -> torch.Te
     return BASELINES[name](batch, cfg, **kwargs)
 
 
-def evaluate_baseline(name: str, batches: Iterable[dict], cfg: Config, metric: Any = None,
-                      **kwargs: Any):
-    """Run a baseline over batches into an :class:`~occprophet.metrics.OccupancyMetric` (returned)."""
-    from .metrics import OccupancyMetric
-
-    metric = metric if metric is not None else OccupancyMetric.from_config(cfg)
-    for batch in batches:
-        metric.update_labels(run_baseline(name, batch, cfg, **kwargs), batch["occupancy"])
-    return metric

@@ -8,7 +8,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from occprophet.baselines import (BASELINES, all_free, evaluate_baseline, oracle_static_world,
+from occprophet.baselines import (BASELINES, all_free, oracle_static_world,
                                   register_baseline, run_baseline, static_world)
 from occprophet.config import load_config
 from occprophet.metrics import OccupancyMetric, confusion_matrix, format_table, iou_from_confusion
@@ -280,13 +280,18 @@ def _static_batch(cfg, b=2):
     return {"occupancy": frame.expand(b, s, x, y, z).clone()}
 
 
+def _scored(name, batch, cfg):
+    metric = OccupancyMetric.from_config(cfg)
+    metric.update_labels(run_baseline(name, batch, cfg), batch["occupancy"])
+    return metric.compute()
+
+
 def test_oracle_static_world_on_static_sequence_is_perfect(cfg):
     batch = _static_batch(cfg)
     pred = oracle_static_world(batch, cfg)
     assert pred.dtype == torch.uint8 and pred.shape == (2, 4, 4, 4, 2)
     assert (pred != IGN).all() and int(pred[0, 0, 3, 3, 1]) == 0  # ignore -> free
-    m = evaluate_baseline("oracle-static-world", [batch], cfg)
-    r = m.compute()
+    r = _scored("oracle-static-world", batch, cfg)
     for key in ("iou_c/gmo", "iou_f/gmo", "iou_f_pooled/gmo", "iou_h1/gmo", "iou_h2/gmo",
                 "iou_f_mean_of_horizons/gmo", "iou_f/mean"):
         assert r[key] == pytest.approx(100.0), key
@@ -301,7 +306,7 @@ def test_all_free_gives_zero(cfg):
     batch = _static_batch(cfg)
     pred = all_free(batch, cfg)
     assert pred.dtype == torch.uint8 and pred.shape == (2, 4, 4, 4, 2) and (pred == 0).all()
-    r = evaluate_baseline("all-free", [batch], cfg).compute()
+    r = _scored("all-free", batch, cfg)
     assert r["iou_c/gmo"] == 0.0 and r["iou_f/gmo"] == 0.0 and r["iou_f_pooled/gmo"] == 0.0
 
 
