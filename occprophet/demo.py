@@ -73,7 +73,7 @@ def run_demo(preset: str, overrides: list[str], minutes: float | None, spec: Run
 
     from .evaluate import baseline_lines, compare_with_baselines, format_comparison, save_summary
     from .profiling import cached_profile
-    from .metric_keys import BEST_SCORE, SCORE_METRIC
+    from .metric_keys import SCORE_METRIC
     from .train.steps import load_model
     from .train.driver import format_summary, run_training
     from .viz import curve_figure, save_figure
@@ -137,12 +137,6 @@ def run_demo(preset: str, overrides: list[str], minutes: float | None, spec: Run
         client.log_figure(summary["mlflow_run_id"], curve, "demo/curve.png")
     print(f"\nvalidation ~IoU_f GMO on {where}; baselines there: " +
           "  ".join(f"{k} {v:.2f}" for k, v in baseline_lines(curve_block).items()))
-    if "at_prefix" in result:  # the same weights on the same sequences: should match the curve
-        best = summary.get("metrics", {}).get(BEST_SCORE)
-        rescored = result["at_prefix"]["model"]["iou_f_pooled"]
-        print("best checkpoint re-scored there: ~IoU_f "
-              + ("-" if rescored is None else f"{rescored:.2f}")
-              + f" (in training: {'-' if best is None else f'{best:.2f}'})")
     print(f"{'step':>6s} {'~IoU_f':>8s}")
     for step, value in history:
         print(f"{step:6d} {value:8.2f}")
