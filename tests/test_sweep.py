@@ -260,8 +260,9 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(cluster, tm
             "--max-failures", "0", *sum((["--set", s] for s in SHRINK if "max_steps" not in s
                                           and "val_every" not in s), []),
             # long enough that the second trial is still training when Ctrl-C lands (at 4 steps
-            # the small w/o All trial finished between being seen running and the SIGINT)
-            "--set", "train.val_every=8", "--max-steps", "24"]
+            # the small w/o All trial finished between being seen running and the SIGINT); one
+            # validation, at the end: nothing here needs the ones in between
+            "--set", "train.val_every=24", "--max-steps", "24"]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     MlflowClient(uri).search_experiments()  # create the store now: polling must not race its migration
     with open(tmp_path / "first.log", "w") as log:
