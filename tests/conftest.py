@@ -3,7 +3,7 @@ import torch
 
 #: the slowest test files (each a Ray module, whose tests share one cluster and run on one
 #: xdist worker, or a long real training), slowest first.  Only the schedule depends on it: with
-#: ``--dist loadgroup --no-loadscope-reorder`` the two workers take work in this order, so the long
+#: ``--dist loadgroup --no-loadscope-reorder`` the workers take work in this order, so the long
 #: ones start first and the short ones fill in at the end.  Every run prints its slowest tests
 #: (``--durations``); update the order when they change.
 SLOWEST_FIRST = ["test_sweep.py", "test_train_ray.py", "test_learning.py", "test_multinode.py",
