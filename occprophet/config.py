@@ -192,6 +192,8 @@ class ModelConfig(_Strict):
             raise ValueError("depth_stop must exceed depth_start by at least one depth_step")
         if self.past_frames < 2:
             raise ValueError("past_frames must be >= 2 (slot t-1 is predicted from history)")
+        if self.forecaster_kernel_size % 2 != 1:  # "same" padding keeps the grid
+            raise ValueError(f"forecaster_kernel_size must be odd, got {self.forecaster_kernel_size}")
         if self.architecture == "occprophet":
             for level in range(self.downsample_layers):
                 width = self.voxel_channels * 2 ** (self.downsample_layers - level)

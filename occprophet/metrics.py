@@ -45,6 +45,7 @@ import torch.nn.functional as F
 
 from .data.batch import IGNORE_LABEL
 
+
 def slot_labels(logits: torch.Tensor, label_shape: tuple[int, ...]) -> torch.Tensor:
     """One slot's logits (B, K, x, y, z) -> labels (B, X, Y, Z) (int64, on the logits' device):
     float32, trilinear upsampling to the label grid (``align_corners=False``; skipped when

@@ -25,7 +25,6 @@ from matplotlib.ticker import MaxNLocator
 
 from .data.batch import IGNORE_LABEL
 
-IGNORE = IGNORE_LABEL
 PANEL_INCH = 2.2
 
 # class maps: 0 free, 1 GMO, 2 GSO, 3 ignore (colours match data/synthetic/pictures.py)
@@ -48,7 +47,7 @@ def _figure(width: float, height: float) -> Figure:
     return fig
 
 
-def bev_classes(occ: np.ndarray, ignore_index: int = IGNORE) -> np.ndarray:
+def bev_classes(occ: np.ndarray, ignore_index: int = IGNORE_LABEL) -> np.ndarray:
     """(..., X, Y, Z) labels -> (..., X, Y): 0 free, 1 GMO, 2 GSO, 3 ignore (all-255 column)."""
     occ = _np(occ)
     gmo = (occ == 1).any(-1)
@@ -57,7 +56,7 @@ def bev_classes(occ: np.ndarray, ignore_index: int = IGNORE) -> np.ndarray:
     return np.select([gmo, gso, ignore], [1, 2, 3], 0).astype(np.uint8)
 
 
-def error_map(pred: np.ndarray, target: np.ndarray, ignore_index: int = IGNORE) -> np.ndarray:
+def error_map(pred: np.ndarray, target: np.ndarray, ignore_index: int = IGNORE_LABEL) -> np.ndarray:
     """(..., X, Y, Z) -> (..., X, Y) GMO errors in BEV: 0 TN, 1 TP, 2 FP, 3 FN, 4 ignore."""
     pred, target = _np(pred), _np(target)
     p = (pred == 1).any(-1)
@@ -66,7 +65,7 @@ def error_map(pred: np.ndarray, target: np.ndarray, ignore_index: int = IGNORE) 
     return np.select([ignore, p & t, p & ~t, ~p & t], [4, 1, 2, 3], 0).astype(np.uint8)
 
 
-def gmo_iou(pred: np.ndarray, target: np.ndarray, ignore_index: int = IGNORE) -> float:
+def gmo_iou(pred: np.ndarray, target: np.ndarray, ignore_index: int = IGNORE_LABEL) -> float:
     """3-D voxel IoU of GMO (%) over the non-ignored voxels; NaN when GMO is absent in both."""
     pred, target = _np(pred), _np(target)
     valid = target != ignore_index
@@ -87,7 +86,7 @@ def _bev_extent(shape: tuple[int, int], lower, upper) -> tuple[tuple[float, ...]
 
 def forecast_figure(pred, target, slot_names: Sequence[str], title: str = "", *,
                     lower: Sequence[float] | None = None, upper: Sequence[float] | None = None,
-                    ignore_index: int = IGNORE, panel_inch: float = PANEL_INCH) -> Figure:
+                    ignore_index: int = IGNORE_LABEL, panel_inch: float = PANEL_INCH) -> Figure:
     """Ground truth / prediction / GMO error map in BEV, one column per output slot.
 
     ``pred`` (T', X, Y, Z) uint8 labels, ``target`` (T', X, Y, Z) uint8 with ``ignore_index``;

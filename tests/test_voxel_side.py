@@ -13,6 +13,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from occprophet.config import ConfigError, load_config
 from occprophet.model.attention import (
     SwinBlock, TemporalAttention, WindowAttention2d, _merge, _partition,
 )
@@ -192,6 +193,8 @@ def test_forecaster_kernel_moves_information_between_voxels(mode):
         assert (neighbour > 0) == reaches, (mode, k, neighbour)
     with pytest.raises(ValueError, match="odd"):
         Forecaster(mode, C, 2, 3, kernel_size=2)
+    with pytest.raises(ConfigError, match=r"forecaster_kernel_size must be odd, got 2"):
+        load_config("cpu-smoke", {"model.forecaster": mode, "model.forecaster_kernel_size": 2})
 
 
 def test_conditional_forecaster_by_hand():

@@ -56,7 +56,7 @@ class Forecaster(nn.Module):
             raise ValueError(f"unknown forecaster mode {mode!r}; allowed: "
                              f"{', '.join(FORECASTER_MODES)}")
         if kernel_size % 2 != 1:
-            raise ValueError(f"model.forecaster_kernel_size must be odd, got {kernel_size}")
+            raise ValueError(f"Forecaster kernel_size must be odd, got {kernel_size}")
         self.mode, self.kernel_size = mode, kernel_size
         self.channels, self.in_frames, self.out_frames = channels, in_frames, out_frames
         cin, cout = in_frames * channels, out_frames * channels

@@ -19,8 +19,6 @@ from torch.utils.checkpoint import checkpoint
 
 from ..data.batch import IGNORE_LABEL
 
-IGNORE_INDEX = IGNORE_LABEL
-
 
 def class_weights(num_classes: int, class_weight: float = 5.0,
                   device: torch.device | str | None = None) -> torch.Tensor:
@@ -41,7 +39,7 @@ def _slot_ce_sum(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tenso
 
 
 def occupancy_loss(logits: torch.Tensor, target: torch.Tensor, class_weight: float = 5.0,
-                   ignore_index: int = IGNORE_INDEX, checkpoint_slots: bool = True) -> torch.Tensor:
+                   ignore_index: int = IGNORE_LABEL, checkpoint_slots: bool = True) -> torch.Tensor:
     """Weighted-mean CE of logits (B, T', K, x, y, z) against uint8 labels (B, T', X, Y, Z).
 
     The logits are upsampled trilinearly (align_corners=False) to the label grid.  The result
@@ -184,11 +182,11 @@ class LossWeights:
     occupancy: float = 0.5
     flow: float = 0.05
     class_weight: float = 5.0
-    ignore_index: int = IGNORE_INDEX
+    ignore_index: int = IGNORE_LABEL
     depth: float = 0.0  # BEVDepth-style depth BCE (``loss.depth_weight``); 0 = off
 
 
-def flow_validity(flow_target: torch.Tensor, ignore_value: float = IGNORE_INDEX) -> torch.Tensor:
+def flow_validity(flow_target: torch.Tensor, ignore_value: float = IGNORE_LABEL) -> torch.Tensor:
     """Official rule: a voxel is supervised when none of its 3 flow components is the fill."""
     return (flow_target != ignore_value).all(dim=2)
 

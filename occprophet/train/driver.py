@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from ..config import Config
-from ..metric_keys import BEST, SCORE_METRIC, VAL
+from ..metric_keys import BEST, BEST_SCORE, GMO_KEYS, SCORE_METRIC, VAL
 from ..storage import check_storage, join, resolve_storage
 from ..tracking import check_tracking, first_line, ray_tags, resolve_tracking_uri
 from .resources import MOCK_GPU, worker_resources
@@ -211,8 +211,8 @@ def format_summary(summary: dict[str, Any]) -> str:
     lines = [
         f"run {summary['name']}: {summary.get('steps')} steps in {summary['wall_s']} s"
         + (f"  ERROR {summary['error']}" if summary.get("error") else ""),
-        f"  GMO  IoU_c {pct('val/iou_c/gmo')}  IoU_f {pct('val/iou_f/gmo')}  "
-        f"~IoU_f {pct('val/iou_f_pooled/gmo')}  (best ~IoU_f {pct('best/score')})",
+        f"  GMO  IoU_c {pct(VAL + GMO_KEYS['iou_c'])}  IoU_f {pct(VAL + GMO_KEYS['iou_f'])}  "
+        f"~IoU_f {pct(SCORE_METRIC)}  (best ~IoU_f {pct(BEST_SCORE)})",
         f"  checkpoints  {summary.get('storage')}",
         f"  best         {summary.get('best_checkpoint')}",
         f"  MLflow       {summary['tracking_uri']}  run {summary.get('mlflow_run_id')}",

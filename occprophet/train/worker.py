@@ -20,7 +20,7 @@ import torch
 from ..config import Config
 from ..profiling import peak_memory_mb
 from ..tracking import RunTracker
-from ..metric_keys import BEST_SCORE, BEST_STEP, SCORE_METRIC, TRAIN
+from ..metric_keys import BEST_SCORE, BEST_STEP, GMO_KEYS, SCORE_METRIC, TRAIN, VAL, VAL_LOSS
 from .resources import format_resources
 from .run_spec import RUN_ID_KEY, TRACKING_ERROR_KEY, RunSpec
 from .steps import Stopwatch, TrainRunner
@@ -162,8 +162,9 @@ class WorkerLoop:
         if r.state.best_step >= 0:
             values.update({BEST_SCORE: r.state.best_score, BEST_STEP: r.state.best_step})
         self._say(f"validation at step {step}: ~IoU_f GMO {score:.2f}  IoU_c "
-                  f"{values.get('val/iou_c/gmo', float('nan')):.2f}  IoU_f "
-                  f"{values.get('val/iou_f/gmo', float('nan')):.2f}  val loss {values['val/loss']:.4f}")
+                  f"{values.get(VAL + GMO_KEYS['iou_c'], float('nan')):.2f}  IoU_f "
+                  f"{values.get(VAL + GMO_KEYS['iou_f'], float('nan')):.2f}  "
+                  f"val loss {values[VAL_LOSS]:.4f}")
         if improved and self.tracker is not None:  # weights only: what evaluation needs
             with tempfile.TemporaryDirectory() as best:
                 r.save_weights(best, extra_meta={"metrics": {SCORE_METRIC: score}})
