@@ -194,6 +194,16 @@ class ModelConfig(_Strict):
             raise ValueError("past_frames must be >= 2 (slot t-1 is predicted from history)")
         if self.forecaster_kernel_size % 2 != 1:  # "same" padding keeps the grid
             raise ValueError(f"forecaster_kernel_size must be odd, got {self.forecaster_kernel_size}")
+        if self.architecture == "ocfnet":
+            # each output slot owns fpn / T' channels of the FPN, and its head halves them once:
+            # at 2 per slot that is one hidden channel, a rank-1 classifier that stays all-free
+            # (measured: a cpu-smoke OCFNet at 12 channels scored IoU 0.0 after 1500 steps)
+            per_slot = self.ocfnet_fpn_channels // self.output_frames
+            if self.ocfnet_fpn_channels % self.output_frames or per_slot < 4:
+                raise ValueError(
+                    f"ocfnet_fpn_channels {self.ocfnet_fpn_channels} must be a multiple of the "
+                    f"{self.output_frames} output slots with at least 4 channels per slot "
+                    f"(>= {4 * self.output_frames})")
         if self.architecture == "occprophet":
             for level in range(self.downsample_layers):
                 width = self.voxel_channels * 2 ** (self.downsample_layers - level)

@@ -6,6 +6,7 @@ import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
+from occprophet.config import ConfigError, load_config
 from occprophet.model.ocfnet import RESNET3D_BLOCKS, OCFNetForecaster
 
 torch.set_num_threads(1)
@@ -146,3 +147,12 @@ def test_bad_widths_rejected():
         OCFNetForecaster(**{**TINY, "fpn_channels": 8})  # 8 channels cannot split over 6 frames
     with pytest.raises(ValueError, match="expected"):
         OCFNetForecaster(**TINY)(torch.zeros(1, 2, TINY["in_channels"], *GRID))
+
+
+def test_ocfnet_heads_need_four_channels_per_output_slot():
+    """12 FPN channels over 6 slots leave the head one hidden channel (a rank-1 classifier that
+    stays all-free); the config refuses it and names the key and the least width that works."""
+    with pytest.raises(ConfigError, match=r"ocfnet_fpn_channels 12 .* at least 4 channels per slot \(>= 24\)"):
+        load_config("cpu-smoke", {"model.architecture": "ocfnet", "model.ocfnet_fpn_channels": 12})
+    ocfnet = {"model.architecture": "ocfnet", "model.input": "occupancy", "loss.depth_weight": 0.0}
+    assert load_config("cpu-smoke", ocfnet).model.ocfnet_fpn_channels == 24

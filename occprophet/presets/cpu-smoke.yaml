@@ -18,7 +18,7 @@ model:
   window_size: 4
   channels_per_head: 8
   ocfnet_channels: 8
-  ocfnet_fpn_channels: 12
+  ocfnet_fpn_channels: 24  # 4 channels per output slot, the fewest the config allows
   # one sample per worker and no SyncBN on CPU: BatchNorm's eval statistics do not match training
   voxel_norm: group
 loss:
