@@ -11,7 +11,7 @@ PRODUCT = """OccProphet: camera-only 4D occupancy forecasting (the OccProphet pa
 Train it distributed on Ray Train, sweep it on Ray Tune, track every run in MLflow, and compare
 it with the static-world baselines, on CPUs or GPUs."""
 EPILOG = """first steps:
-  occprophet demo                     profile, train cpu-demo (~15 min on 2 CPU cores), compare
+  occprophet demo                     profile, train cpu-demo (a 15-min budget on 2 CPU cores), compare
   occprophet presets                  the named configurations
   occprophet config --preset cpu-demo what `train` runs by default, as YAML
   occprophet train --help             every flag of a verb, with its default

@@ -13,7 +13,7 @@
 3. *the world-model setting* (``model.input: occupancy``: ground-truth past occupancy in, so the
    voxel part must forecast, not see): memorising a few sequences must reproduce the moving
    agents in the future slots, well above the ground-truth present copied forward and above
-   its own frozen past (README "The world-model setting" says what held-out runs reach).
+   its own frozen past (docs/world-model.md says what held-out runs reach).
 
 They are part of the default run (CI); ``python -m pytest -m learning`` runs only them.  Both run
 the real ``TrainRunner`` (the same steps Ray workers run) in-process, on one thread, as measured.

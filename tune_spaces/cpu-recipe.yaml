@@ -1,6 +1,6 @@
 # How the CPU recipe of the cpu-* presets was found: a ladder from the official recipe to ours, each
 # row one change, trained for a few minutes on the (denser) synthetic world and scored on held-out
-# sequences; the flow-weight rows were tried and not taken (README "A CPU recipe that learns").
+# sequences; the flow-weight rows were tried and not taken (docs/cpu-recipe.md).
 # Run:  occprophet sweep tune_spaces/cpu-recipe.yaml
 name: cpu-recipe
 description: CPU training recipe ladder, official -> ours (cpu-smoke, synthetic world)

@@ -1,7 +1,7 @@
 description: >
   Tiny, for tests: the full architecture with every width shrunk; a train step takes about a second on one core.
-  Carries the CPU training recipe the cpu-* presets share (found with the project's own sweeps; README "A CPU
-  recipe that learns"): GroupNorm in the voxel part, lr 4e-3 on every parameter with a per-step cosine, class weight 20.
+  Carries the CPU training recipe the cpu-* presets share (found with the project's own sweeps;
+  docs/cpu-recipe.md): GroupNorm in the voxel part, lr 4e-3 on every parameter with a per-step cosine, class weight 20.
 base: paper-nuscenes
 grid: {lower: [-12.8, -12.8, -2.0], upper: [12.8, 12.8, 4.4], label_voxel: 0.8, feature_stride: 2}
 cameras: {image_size: [32, 64]}
