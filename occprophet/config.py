@@ -140,6 +140,11 @@ class ModelConfig(_Strict):
     # 4 voxels): the past frames' features are zero, only their pose channels remain.  With
     # input "occupancy" the labels are already in the present frame: only "released" changes it
     warp_mode: WarpMode = "bilinear"
+    # what the lift places each pixel's context at: "predicted", the depth net's distribution
+    # (the paper); "target", the batch's depth as a one-hot bin (pixels without one lift
+    # nothing; the depth branch is frozen and not run), an oracle rung that tells whether
+    # depth or semantics is what a camera model fails to learn
+    lift_depth: Literal["predicted", "target"] = "predicted"
     # voxel side
     # "batch" as upstream (SyncBN across GPUs); "group" for one-sample-per-worker training, where
     # BatchNorm's running statistics do not match its per-sequence batch statistics
@@ -175,7 +180,10 @@ class ModelConfig(_Strict):
         """How results name what the model saw (summaries, the evaluator, the demo)."""
         if self.input == "occupancy":
             return "occupancy: ground-truth past occupancy in (world-model setting, no perception)"
-        return "cameras" + (" (released warp: past frames zero)" if self.warp_mode == "released" else "")
+        notes = [note for on, note in ((self.warp_mode == "released", "released warp: past frames zero"),
+                                       (self.lift_depth == "target", "lift at the target depth"))
+                 if on]
+        return "cameras" + (f" ({'; '.join(notes)})" if notes else "")
 
     @property
     def output_frames(self) -> int:
@@ -282,6 +290,11 @@ class Config(_Strict):
     data: DataConfig = DataConfig()
     train: TrainConfig = TrainConfig()
 
+    @property
+    def reads_depth_targets(self) -> bool:
+        """Whether training reads the batch's ``depth`` (the depth loss, or the target-depth lift)."""
+        return self.loss.depth_weight > 0 or self.model.lift_depth == "target"
+
     @model_validator(mode="after")
     def _cross_checks(self) -> Config:
         want = TASK_CLASSES[self.data.task]
@@ -292,6 +305,13 @@ class Config(_Strict):
         h, w = self.cameras.image_size
         if h % 32 or w % 32:
             raise ValueError(f"cameras.image_size {h}x{w} must be multiples of 32 (ResNet stride)")
+        if self.model.lift_depth == "target" and not self.model.uses_cameras:
+            raise ValueError("model.lift_depth='target' places image features at the target depth; "
+                             "model.input='occupancy' has no image side: use lift_depth='predicted'")
+        if self.model.lift_depth == "target" and self.loss.depth_weight > 0:
+            raise ValueError(
+                f"loss.depth_weight={self.loss.depth_weight:g} supervises the predicted depth, which "
+                "model.lift_depth='target' does not use: set loss.depth_weight=0")
         if self.model.input == "occupancy" and self.loss.depth_weight > 0:
             raise ValueError(
                 f"loss.depth_weight={self.loss.depth_weight:g} supervises the image side's depth, "

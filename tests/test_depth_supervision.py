@@ -200,3 +200,42 @@ def test_train_step_and_validate_with_depth_loss():
                                           rel=1e-5)
     values, _ = runner.validate()
     assert math.isfinite(values["val/loss"]) and values["val/loss"] > values["val/loss_occupancy"]
+
+
+def test_lift_at_target_depth_places_each_pixel_at_its_bin():
+    """``model.lift_depth: target``: the lifted distribution is the one-hot bin of each feature
+    pixel's nearest target depth (zero where it has none), the depth branch is frozen and gets
+    no gradient, the rest trains; the dataset renders the depth it needs."""
+    cfg = load_config("cpu-smoke", {"model.lift_depth": "target"})
+    torch.manual_seed(0)
+    model = build_model(cfg).train()
+    lift = model.lift
+    target = torch.zeros(1, *cfg.cameras.image_size)
+    target[0, :4, :8] = 5.5                                  # patch (0, 0): bin floor((5.5 - 1) / 2) = 2
+    target[0, 8:16, 8:16] = 30.0                             # beyond depth_stop 25: no bin
+    dist = lift.target_distribution(target)                  # (1, D, h, w)
+    assert dist.shape == (1, cfg.model.depth_bins, *lift.feat_size)
+    assert dist[0, :, 0, 0].tolist() == [0.0, 0.0, 1.0] + [0.0] * (cfg.model.depth_bins - 3)
+    assert dist[0, :, 1, 1].sum() == 0 and dist.sum() == 1   # out of range and empty lift nothing
+
+    sample = build_dataset(cfg, "train")[0]
+    assert "depth" in sample                                 # "auto" renders it for the lift
+    batch = collate([sample])
+    losses = model.loss(model(batch), batch)
+    assert set(losses) == {"loss", "loss_occupancy", "loss_flow"}
+    losses["loss"].backward()
+    assert all(not p.requires_grad and p.grad is None for p in lift.depth_net.depth_conv.parameters())
+    assert lift.depth_net.context_conv.weight.grad.abs().sum() > 0
+    assert cfg.model.input_label == "cameras (lift at the target depth)"
+    with pytest.raises(ValueError, match="needs the batch's 'depth' targets"):
+        model({k: v for k, v in batch.items() if k != "depth"})
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"model.lift_depth": "target", "loss.depth_weight": 3.0}, "does not use: set loss.depth_weight=0"),
+    ({"model.lift_depth": "target", "model.input": "occupancy"}, "has no image side"),
+])
+def test_lift_at_target_depth_refuses_what_cannot_apply(overrides, message):
+    from occprophet.config import ConfigError
+    with pytest.raises(ConfigError, match=message):
+        load_config("cpu-smoke", overrides)

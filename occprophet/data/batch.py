@@ -70,7 +70,7 @@ def random_batch(cfg: Config, batch_size: int = 1, device: str | torch.device = 
     For profiling, latency measurement and unit tests: the geometry is the nuScenes-like rig
     (so lifted points land in the grid), the ego drives forward at ~5 m/s, images and labels
     are noise.  Works on the ``meta`` device (values are then undefined, shapes exact).
-    ``depth`` (default: when ``cfg.loss.depth_weight > 0``) adds the optional ``depth`` key:
+    ``depth`` (default: when ``cfg.reads_depth_targets``) adds the optional ``depth`` key:
     30 % of the pixels hold a uniform depth in [0, depth_stop + depth_start) m, the rest 0.
     """
     m, g = cfg.model, cfg.grid
@@ -89,7 +89,7 @@ def random_batch(cfg: Config, batch_size: int = 1, device: str | torch.device = 
         "flow_valid": ((b, s, fx, fy, fz), torch.bool),
     }
     if depth is None:
-        depth = cfg.loss.depth_weight > 0
+        depth = cfg.reads_depth_targets
     if depth:
         shapes["depth"] = ((b, t, n, h, w), torch.float32)
     if torch.device(device).type == "meta":

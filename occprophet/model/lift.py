@@ -17,6 +17,7 @@ from torchvision.models.resnet import BasicBlock
 from occprophet.config import depth_bin_count
 from occprophet.geometry import frustum_points
 from occprophet.model.layers import ConvNormAct, DeformableConv2d, checkpoint_call, run_checkpointed
+from occprophet.model.losses import depth_bin_targets, downsample_min_depth
 
 __all__ = ["CAMERA_PARAM_DIMS", "DepthNet", "LiftSplat", "camera_params", "frustum_points", "voxel_pool"]
 
@@ -107,13 +108,21 @@ class DepthNet(nn.Module):
             nn.Conv2d(mid_channels, depth_bins, kernel_size=1),
         )
 
-    def forward(self, features: torch.Tensor, camera: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """features (B', Cin, h, w), camera (B', dims) -> depth logits (B', D, h, w), context (B', Cc, h, w)."""
+    def forward(self, features: torch.Tensor, camera: torch.Tensor,
+                with_depth: bool = True) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """features (B', Cin, h, w), camera (B', dims) -> depth logits (B', D, h, w) (None
+        without ``with_depth``), context (B', Cc, h, w)."""
         camera = self.camera_norm(camera)  # (B', dims)
         x = self.reduce_conv(features)  # (B', mid, h, w)
         context = self.context_conv(self.context_gate(x, self.context_mlp(camera)))  # (B', Cc, h, w)
+        if not with_depth:
+            return None, context
         depth_logits = self.depth_conv(self.depth_gate(x, self.depth_mlp(camera)))  # (B', D, h, w)
         return depth_logits, context
+
+    def depth_branch(self) -> list[nn.Module]:
+        """The modules only the depth logits use (frozen when the lift reads target depth)."""
+        return [self.depth_mlp, self.depth_gate, self.depth_conv]
 
 
 def voxel_pool(
@@ -176,15 +185,37 @@ class LiftSplat(nn.Module):
         self.register_buffer(
             "depth_values", depth_start + depth_step * torch.arange(depth_bins, dtype=torch.float32),
             persistent=False)
+        self.depth_step = float(depth_step)
         self.depth_net = DepthNet(in_channels, mid_channels, context_channels, depth_bins, CAMERA_PARAM_DIMS)
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.feat_size = tuple(-(-n // out_stride) for n in self.image_size)  # ceil, as the encoder
         self.grid_lower = tuple(float(v) for v in grid_lower)
         self.voxel_size = tuple(float(v) for v in voxel_size)
         self.grid_shape = tuple(int(n) for n in grid_shape)
+        self.out_stride = out_stride
         self.out_channels = context_channels
         #: recompute the depth net and each frame's splat in the backward pass
         self.checkpoint = False
+        #: place the context at the target depth (``model.lift_depth: target``) instead of the
+        #: predicted distribution; the depth branch then gets no gradient, so it is frozen
+        #: (DDP runs with find_unused_parameters=False)
+        self.depth_from_target = False
+
+    def use_target_depth(self) -> None:
+        """Lift at the batch's depth from now on (``model.lift_depth: target``)."""
+        self.depth_from_target = True
+        for module in self.depth_net.depth_branch():
+            module.requires_grad_(False)
+
+    def target_distribution(self, target: torch.Tensor) -> torch.Tensor:
+        """Depth (B', H, W) metres, 0 = none -> one-hot over the bins (B', D, h, w): per feature
+        pixel the nearest depth of its patch (as the depth loss bins it); no depth, all zero."""
+        bins = self.depth_values.numel()
+        nearest = downsample_min_depth(target, self.out_stride, self.feat_size)    # (B', h, w)
+        index, valid = depth_bin_targets(nearest, float(self.depth_values[0]),
+                                         self.depth_step, bins)
+        onehot = F.one_hot(index, bins).permute(0, 3, 1, 2).to(target.dtype)       # (B', D, h, w)
+        return onehot * valid[:, None].to(target.dtype)
 
     def _splat(self, depth: torch.Tensor, context: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         """One frame: depth (N, D, h, w) x context (N, h, w, Cc) summed into (1, Cc, X, Y, Z).
@@ -198,13 +229,14 @@ class LiftSplat(nn.Module):
 
     def forward(
         self, feats: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor, img_aug: torch.Tensor,
-        return_depth: bool = False,
+        return_depth: bool = False, depth_target: torch.Tensor | None = None,
     ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """feats (B, T, N, Cin, h, w) + camera geometry (B, T, N, ...) -> (B, T, Cc, X, Y, Z).
 
         ``return_depth``: also return the depth distribution (B, T, N, D, h, w), softmax
         probabilities over the bins ``depth_values`` (a view of what is lifted; for depth
-        supervision).  Nothing is kept on the module.
+        supervision).  ``depth_target`` (B, T, N, H, W) metres: what :attr:`depth_from_target`
+        lifts at.  Nothing is kept on the module.
         """
         batch, frames, cams, _, feat_h, feat_w = feats.shape
         if (feat_h, feat_w) != self.feat_size:
@@ -212,8 +244,15 @@ class LiftSplat(nn.Module):
                              f"at stride {self.image_size[0] // self.feat_size[0]} (expected {self.feat_size})")
         camera = camera_params(intrinsics, img_aug, cam_to_ego).reshape(batch * frames * cams, -1)
         depth_logits, context = run_checkpointed(self.depth_net, feats.flatten(0, 2),
-                                                 camera.to(feats.dtype), enabled=self.checkpoint)
-        depth = depth_logits.softmax(dim=1)  # (B*T*N, D, h, w)
+                                                 camera.to(feats.dtype), not self.depth_from_target,
+                                                 enabled=self.checkpoint)
+        if self.depth_from_target:
+            if depth_target is None:
+                raise ValueError("model.lift_depth='target' needs the batch's 'depth' targets "
+                                 "(the synthetic world renders them; real data: data.depth_targets)")
+            depth = self.target_distribution(depth_target.flatten(0, 2).to(context.dtype))
+        else:
+            depth = depth_logits.softmax(dim=1)  # (B*T*N, D, h, w)
         bins = depth.shape[1]
         depth = depth.reshape(batch * frames, cams, bins, feat_h, feat_w)
         context = context.reshape(batch * frames, cams, -1, feat_h, feat_w).permute(0, 1, 3, 4, 2)  # (BT,N,h,w,Cc)

@@ -105,6 +105,8 @@ class OccupancyForecaster(nn.Module):
                 g.lower, self.voxel_size, g.feature_shape)
             self.image_encoder.trunk.checkpoint_blocks = "image_encoder" in self.checkpoint_stages
             self.lift.checkpoint = "lift" in self.checkpoint_stages
+            if m.lift_depth == "target":
+                self.lift.use_target_depth()
             voxel_channels = m.lift_channels
         else:
             self.occupancy_input = OccupancyInput(m.num_classes, g.feature_stride)
@@ -150,7 +152,9 @@ class OccupancyForecaster(nn.Module):
         with self._image_autocast(images):
             feats = self.image_encoder(images.flatten(0, 2))            # (BTN, Cf, h, w)
             feats = feats.unflatten(0, (b, t, n))                       # (B, T, N, Cf, h, w)
-            lifted = self.lift(feats, *geometry, return_depth=self.loss_weights.depth > 0)
+            depth_target = batch.get("depth") if self.lift.depth_from_target else None
+            lifted = self.lift(feats, *geometry, return_depth=self.loss_weights.depth > 0,
+                               depth_target=None if depth_target is None else depth_target[:, :t])
         voxels, depth = lifted if isinstance(lifted, tuple) else (lifted, None)
         return voxels.float(), depth
 

@@ -138,7 +138,7 @@ class SyntheticDataset(Dataset):
     ``len`` is ``cfg.data.train_sequences`` / ``val_sequences``; item ``i`` of a split is a pure
     function of (``cfg.data.seed``, split, i) (numpy ``SeedSequence`` of the three, so the splits
     are disjoint streams), identical in every process and worker.
-    ``depth`` (default: ``data.depth_targets`` "on", or "auto" with ``loss.depth_weight > 0``) adds
+    ``depth`` (default: ``data.depth_targets`` "on", or "auto" when ``cfg.reads_depth_targets``) adds
     the ``depth`` targets (T, N, H, W); ``debug=True`` adds ``depth`` and ``hit`` (T, N, H, W).
     ``ground_gso`` (default on, as Cam4DOcc's 3-class mapping counts driveable surface, sidewalk and
     terrain as GSO) labels the ground voxel layer as GSO in the 3-class tasks; off keeps it free.
@@ -152,9 +152,9 @@ class SyntheticDataset(Dataset):
         self.cfg = cfg
         self.split = split
         self.debug = debug
-        # "auto": only when a loss reads it (it is 4 bytes per pixel: 26 MB a sample at paper size)
+        # "auto": only when training reads it (it is 4 bytes per pixel: 26 MB a sample at paper size)
         wanted = cfg.data.depth_targets == "on" or (
-            cfg.data.depth_targets == "auto" and cfg.loss.depth_weight > 0)
+            cfg.data.depth_targets == "auto" and cfg.reads_depth_targets)
         self.depth = wanted if depth is None else bool(depth)
         self.cameras = cfg.model.uses_cameras  # else labels and ego motion only
         self.options = {"ground_gso": ground_gso, "visibility_filter": visibility_filter,
