@@ -70,6 +70,15 @@ def test_bad_checkpoints_fail_clearly(tmp_path):
     other = load_config("cpu-smoke", {**SMALL, "model.voxel_channels": 16, "model.channels_per_head": 16})
     with pytest.raises(CheckpointError, match="model.voxel_channels"):
         TrainRunner(other).restore(tmp_path / "ok")
+    # a checkpoint from before an option existed reads as made with its default ...
+    meta_path = tmp_path / "ok" / "meta.json"
+    meta = json.loads(meta_path.read_text())
+    del meta["architecture"]["model.lift_depth"]
+    meta_path.write_text(json.dumps(meta))
+    read_checkpoint(tmp_path / "ok", cfg)
+    # ... and still differs from a config that sets another value
+    with pytest.raises(CheckpointError, match="model.lift_depth: checkpoint 'predicted' vs config 'target'"):
+        read_checkpoint(tmp_path / "ok", load_config("cpu-smoke", {**SMALL, "model.lift_depth": "target"}))
     (tmp_path / "ok" / "state.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="unreadable"):
         runner.restore(tmp_path / "ok")

@@ -301,7 +301,9 @@ def read_checkpoint(directory: str | Path, cfg: Config | None = None,
                               f"this version reads format {CHECKPOINT_FORMAT}")
     if cfg is not None:
         mine = architecture_fingerprint(cfg)
-        theirs = meta.get("architecture", {})
+        # an option added after the checkpoint was made is absent from its meta: the code that
+        # made it behaved as the option's default does
+        theirs = {**architecture_fingerprint(Config()), **meta.get("architecture", {})}
         diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
         if diff:
             shown = ", ".join(f"{k}: checkpoint {theirs.get(k)!r} vs config {mine.get(k)!r}"
