@@ -229,6 +229,8 @@ def test_lift_at_target_depth_places_each_pixel_at_its_bin():
     assert cfg.model.input_label == "cameras (lift at the target depth)"
     with pytest.raises(ValueError, match="needs the batch's 'depth' targets"):
         model({k: v for k, v in batch.items() if k != "depth"})
+    # it profiles on the meta device, without the frozen depth branch's parameters
+    assert profile(cfg)["params_m"] < profile(load_config("cpu-smoke"))["params_m"]
 
 
 @pytest.mark.parametrize("overrides, message", [

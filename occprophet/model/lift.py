@@ -185,7 +185,7 @@ class LiftSplat(nn.Module):
         self.register_buffer(
             "depth_values", depth_start + depth_step * torch.arange(depth_bins, dtype=torch.float32),
             persistent=False)
-        self.depth_step = float(depth_step)
+        self.depth_start, self.depth_step = float(depth_start), float(depth_step)
         self.depth_net = DepthNet(in_channels, mid_channels, context_channels, depth_bins, CAMERA_PARAM_DIMS)
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.feat_size = tuple(-(-n // out_stride) for n in self.image_size)  # ceil, as the encoder
@@ -212,10 +212,9 @@ class LiftSplat(nn.Module):
         pixel the nearest depth of its patch (as the depth loss bins it); no depth, all zero."""
         bins = self.depth_values.numel()
         nearest = downsample_min_depth(target, self.out_stride, self.feat_size)    # (B', h, w)
-        index, valid = depth_bin_targets(nearest, float(self.depth_values[0]),
-                                         self.depth_step, bins)
-        onehot = F.one_hot(index, bins).permute(0, 3, 1, 2).to(target.dtype)       # (B', D, h, w)
-        return onehot * valid[:, None].to(target.dtype)
+        index, valid = depth_bin_targets(nearest, self.depth_start, self.depth_step, bins)
+        bin_ids = torch.arange(bins, device=target.device)[:, None, None]         # (D, 1, 1)
+        return ((index[:, None] == bin_ids) & valid[:, None]).to(target.dtype)    # (B', D, h, w)
 
     def _splat(self, depth: torch.Tensor, context: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         """One frame: depth (N, D, h, w) x context (N, h, w, Cc) summed into (1, Cc, X, Y, Z).
