@@ -4,8 +4,9 @@ The protocol is Cam4DOcc's (``occprophet.metrics``): logits upsampled to the lab
 IoU_c on the present slot, IoU_f on the last slot, ~IoU_f pooled over all future slots, plus the
 per-horizon IoUs.
 
-:func:`score_sources` is the one data pass behind everything here: each sequence is read once and
-the model (if any) runs once per sequence, feeding one :class:`OccupancyMetric` per *source*:
+:func:`score_sources` is the one data pass behind everything here (:func:`occprophet.scoring.score`
+over a split): each sequence is read once and the model (if any) runs once per sequence,
+feeding one :class:`OccupancyMetric` per *source*:
 
 * ``model``: the model's own forecast;
 * ``static-world-own-present``: the model's present-slot prediction (output slot 1 = t) copied
@@ -24,117 +25,41 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from .baselines import BASELINES, run_baseline, static_world
+from .baselines import BASELINES
 from .config import Config
 from .data import build_dataset, collate
-from .data.batch import OBSERVED_FRAME_KEYS, observed_occupancy, to_device
 from .metric_keys import GMO_KEYS
-from .metrics import PRESENT_SLOT, OccupancyMetric, predicted_labels
+from .metrics import OccupancyMetric
+from .scoring import FROZEN_PAST, MODEL, OWN_PRESENT, check_sources, score
 
-MODEL = "model"
-OWN_PRESENT = "static-world-own-present"
-FROZEN_PAST = "model-frozen-past"
-MODEL_SOURCES = (MODEL, OWN_PRESENT, FROZEN_PAST)
 #: the baselines of the demo's comparison, in table order
 COMPARED_BASELINES = ("all-free", OWN_PRESENT, "oracle-static-world", "constant-velocity")
-
-
-def _progress_line(done: int, count: int, start: float) -> str:
-    rate = done / max(time.perf_counter() - start, 1e-9)
-    return (f"{done}/{count} sequences  {rate:.2f}/s  "
-            f"ETA {(count - done) / rate:.0f} s")
 
 
 def score_sources(cfg: Config, sources: Sequence[str], split: str = "val", *, model=None,
                   limit: int | None = None, device: str | torch.device = "cpu",
                   progress: Callable[[str], None] | None = None, prefix: int | None = None,
                   ) -> tuple[int, dict[str, OccupancyMetric], dict[str, OccupancyMetric] | None]:
-    """One pass over the first ``limit`` sequences of ``split``, one metric per source.
+    """:func:`occprophet.scoring.score` over the first ``limit`` sequences of ``split``.
 
-    Each sequence is read once; with a model source the model runs once on it, and that one
-    forward feeds both ``model`` and ``static-world-own-present``.  Returns ``(sequences,
-    {source: metric}, {source: metric after the first prefix sequences} or None)``; ``prefix``
-    takes a snapshot on the way (the in-training validation scores the first ``val_limit``).
-    The model is put in eval mode for the pass and its previous mode restored after.
+    Returns ``(sequences, {source: metric}, {source: metric after the first prefix sequences}
+    or None)``; ``prefix`` takes a snapshot on the way (the in-training validation scores the
+    first ``val_limit``).
     """
-    sources = list(dict.fromkeys(sources))
-    if not sources:
-        raise ValueError("score_sources needs at least one source")
-    for name in sources:
-        if name not in MODEL_SOURCES and (name not in BASELINES or name == "static-world"):
-            known = sorted(set(MODEL_SOURCES) | set(BASELINES) - {"static-world"})
-            raise ValueError(f"unknown source {name!r}; available: {', '.join(known)}")
-    needs_model = any(name in MODEL_SOURCES for name in sources)
-    if needs_model and model is None:
-        raise ValueError(f"sources {', '.join(n for n in sources if n in MODEL_SOURCES)} need a model")
+    sources = check_sources(sources, model is not None)
     dataset = build_dataset(cfg, split)
     count = min(len(dataset), limit or len(dataset))
-    wants_tracks = "constant-velocity" in sources
-    if wants_tracks and not hasattr(dataset, "tracks"):
-        raise ValueError("the constant-velocity baseline needs the synthetic world's box tracks "
-                         f"(data.dataset={cfg.data.dataset})")
-    metrics = {name: OccupancyMetric.from_config(cfg) for name in sources}
-    early: dict[str, OccupancyMetric] | None = None
-    was_training = bool(model is not None and model.training)
-    if model is not None:
-        model.eval()
-    start = time.perf_counter()
-    try:
-        with torch.no_grad():
-            for index in range(count):
-                batch = collate([dataset[index]])
-                target = batch["occupancy"]
-                if needs_model:
-                    on_device = to_device(batch, device)
-                if MODEL in metrics or OWN_PRESENT in metrics:
-                    logits = model(on_device)["occupancy"]
-                    if MODEL in metrics:
-                        metrics[MODEL].update_logits(logits, on_device["occupancy"])
-                    if OWN_PRESENT in metrics:
-                        present = predicted_labels(logits[0, PRESENT_SLOT:PRESENT_SLOT + 1],
-                                                   target.shape[-3:])
-                        metrics[OWN_PRESENT].update_labels(static_world(present, cfg), target)
-                    del logits
-                if FROZEN_PAST in metrics:
-                    logits = model(freeze_past(on_device, cfg.model.past_frames))["occupancy"]
-                    metrics[FROZEN_PAST].update_logits(logits, on_device["occupancy"])
-                    del logits
-                for name in sources:
-                    if name in MODEL_SOURCES:
-                        continue
-                    extra = {"tracks": dataset.tracks(index)} if name == "constant-velocity" else {}
-                    metrics[name].update_labels(run_baseline(name, batch, cfg, **extra), target)
-                if prefix is not None and index + 1 == prefix:
-                    early = {k: OccupancyMetric.from_state_dict(m.state_dict()) for k, m in metrics.items()}
-                if progress and ((index + 1) % 10 == 0 or index + 1 == count):
-                    progress(_progress_line(index + 1, count, start))
-    finally:
-        if was_training:
-            model.train()
-    return count, metrics, early
-
-
-def freeze_past(batch: dict, past_frames: int) -> dict:
-    """A copy of ``batch`` whose observed frames all show the present: images, cameras (and the
-    optional depth) and the observed occupancy (what a ``model.input: occupancy`` model reads)
-    of frame T-1 in every observed slot, identity ego motion between them.  The labels and
-    future motions are untouched, so only what the model can see of motion changes."""
-    present = past_frames - 1
-    frozen = dict(batch, observed_occupancy=observed_occupancy(batch, past_frames))
-    for key in OBSERVED_FRAME_KEYS:
-        if key in frozen:                                            # (B, T, ...)
-            frozen[key] = frozen[key][:, present:present + 1].expand_as(frozen[key]).clone()
-    ego_motion = batch["ego_motion"].clone()                         # (B, S, 4, 4)
-    ego_motion[:, :present] = torch.eye(4, dtype=ego_motion.dtype, device=ego_motion.device)
-    frozen["ego_motion"] = ego_motion
-    return frozen
+    sequences = ((index, collate([dataset[index]])) for index in range(count))
+    scores = score(cfg, sequences, sources, model=model, device=device,
+                   tracks=getattr(dataset, "tracks", None), prefix=prefix, count=count,
+                   progress=progress)
+    return scores.sequences, scores.metrics, scores.at_prefix
 
 
 def check_source(baseline: str | None, with_model: bool, frozen_past: bool = False) -> None:

@@ -14,10 +14,10 @@ from occprophet.cli import build_parser, demo_schedule, main
 from occprophet.config import load_config
 from occprophet.data import build_dataset, collate
 from occprophet.evaluate import (COMPARED_BASELINES, compare_with_baselines, evaluate,
-                                 format_comparison, freeze_past, save_summary, score_sources,
-                                 verdict)
+                                 format_comparison, save_summary, score_sources, verdict)
 from occprophet.metrics import OccupancyMetric
 from occprophet.metrics import predicted_labels
+from occprophet.scoring import freeze_past
 from occprophet.train.steps import TrainRunner, load_model
 
 GMO3 = ("iou_c", "iou_f", "iou_f_pooled")

@@ -13,7 +13,7 @@ import torch
 
 from occprophet.config import ConfigError, load_config
 from occprophet.data.batch import CAMERA_KEYS, observed_occupancy, random_batch
-from occprophet.evaluate import freeze_past
+from occprophet.scoring import freeze_past
 from occprophet.model import build_model
 from occprophet.model.occupancy_input import OccupancyInput
 from occprophet.profiling import profile

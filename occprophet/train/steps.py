@@ -26,8 +26,8 @@ from ..data import build_dataset, collate
 from ..data.batch import to_device
 from ..data.sampler import ShardedEpochSampler
 from ..metric_keys import SCORE_METRIC, VAL, VAL_LOSS, VAL_LOSS_OCCUPANCY  # noqa: F401 - SCORE_METRIC: its old home
-from ..metrics import OccupancyMetric, predicted_labels
 from ..model import build_model
+from ..scoring import MODEL, score
 from ..storage import local_copy
 from .errors import CheckpointError
 from .optim import build_optimizer, build_scheduler, class_weight_at
@@ -182,7 +182,6 @@ class TrainRunner:
     @torch.no_grad()
     def validate(self, keep_example: bool = False) -> tuple[dict[str, float], dict | None]:
         """Streaming metric over this rank's shard of the val split, merged over all ranks."""
-        self.net.eval()
         if self.world_size > 1:
             # score the weights the checkpoint holds: rank 0's BatchNorm statistics on every
             # rank (without SyncBN each rank's running stats drift apart between forwards)
@@ -190,28 +189,16 @@ class TrainRunner:
                 dist.broadcast(buffer, src=0)
         limit = min(len(self.val_set), self.cfg.train.val_limit or len(self.val_set))
         sampler = ShardedEpochSampler(limit, self.rank, self.world_size, shuffle=False)
-        metric = OccupancyMetric.from_config(self.cfg)
-        loss_sum = torch.zeros(3, dtype=torch.float64)
-        example = None
         class_weight = class_weight_at(self.state.step, self.total_steps, self.cfg.loss)
-        for batch in self._loader(self.val_set, sampler, 1):
-            batch = to_device(batch, self.device)
-            out = self.model(batch)  # the bare model: no DDP hooks needed without backward
-            losses = self.model.loss(out, batch, class_weight)
-            loss_sum += torch.tensor([float(losses["loss"]), float(losses["loss_occupancy"]), 1.0],
-                                     dtype=torch.float64)
-            metric.update_logits(out["occupancy"], batch["occupancy"])
-            if keep_example and example is None:
-                example = {"pred": predicted_labels(out["occupancy"][0], batch["occupancy"].shape[-3:]),
-                           "target": batch["occupancy"][0, -out["occupancy"].shape[1]:].cpu(),
-                           "sequence_id": batch["sequence_id"][0]}
-        metric.reduce_()
-        if self.world_size > 1:
-            dist.all_reduce(loss_sum)
-        values = {VAL + k: v for k, v in metric.compute().items()}
-        values[VAL_LOSS] = float(loss_sum[0] / max(loss_sum[2], 1))
-        values[VAL_LOSS_OCCUPANCY] = float(loss_sum[1] / max(loss_sum[2], 1))
-        return values, example
+        # the bare model: no DDP hooks needed without backward
+        scores = score(self.cfg, zip(sampler, self._loader(self.val_set, sampler, 1)), [MODEL],
+                       model=self.model, device=self.device, keep_example=keep_example,
+                       criterion=lambda out, batch: self.model.loss(out, batch, class_weight))
+        scores.reduce_()
+        values = {VAL + k: v for k, v in scores.metrics[MODEL].compute().items()}
+        losses = scores.mean_losses()
+        values[VAL_LOSS], values[VAL_LOSS_OCCUPANCY] = losses["loss"], losses["loss_occupancy"]
+        return values, scores.example
 
     # --------------------------------------------------------------------------- checkpoints
 
