@@ -75,11 +75,11 @@ class Variant:
     def __init__(self, name: str, pkg: str, args: argparse.Namespace) -> None:
         self.name = name
         config = importlib.import_module(f"{pkg}.config")
-        model_mod = importlib.import_module(f"{pkg}.model")
+        model_setup = importlib.import_module(f"{pkg}.train.model_setup")
         batch_mod = importlib.import_module(f"{pkg}.data.batch")
         self.cfg = config.load_config(args.preset, args.set)
         torch.manual_seed(args.seed)
-        model = model_mod.build_model(self.cfg)
+        model, self.criterion = model_setup.build_training_model(self.cfg)
         model.train()
         self.grad_clip = self.cfg.train.grad_clip
         self.part = args.part
@@ -106,7 +106,7 @@ class Variant:
 
     def loss(self) -> torch.Tensor:
         if self.part == "model":
-            return self.model.loss(self.model(self.batch), self.batch)["loss"]
+            return self.criterion(self.model(self.batch), self.batch)["loss"]
         if self.part == "branch":
             out = {"occupancy": self.module["head"](self.module["branch"](self.motion))}
         else:

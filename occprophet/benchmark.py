@@ -60,15 +60,15 @@ def _build(part: str, preset: str, overrides: list[str], device: Any, seed: int)
 
     from occprophet.config import load_config
     from occprophet.data.batch import random_batch
-    from occprophet.model import build_model
+    from occprophet.train.model_setup import build_training_model
 
     cfg = load_config(preset, overrides)
     torch.manual_seed(seed)
-    model = build_model(cfg)
+    model, criterion = build_training_model(cfg)
     if part == "model":
         model.to(device)
         batch = random_batch(cfg, cfg.train.batch_size, device=device)
-        return model, (lambda: model.loss(model(batch), batch)["loss"]), cfg, batch
+        return model, (lambda: criterion(model(batch), batch)["loss"]), cfg, batch
 
     branch = model.voxel_net.occupancy_branch
     del model                                  # the image side is not part of this measurement

@@ -30,6 +30,9 @@ Precision = Literal["fp32", "bf16", "fp16"]
 #: model stages ``train.activation_checkpointing`` can recompute in the backward pass
 CheckpointStage = Literal["image_encoder", "lift", "observer", "forecaster", "refiner", "heads"]
 CHECKPOINT_STAGES: tuple[str, ...] = get_args(CheckpointStage)
+#: the stages of the image side, and of OccProphet's voxel part (OCFNet's has none of these)
+IMAGE_STAGES = frozenset({"image_encoder", "lift"})
+VOXEL_STAGES = frozenset(CHECKPOINT_STAGES) - IMAGE_STAGES
 
 #: classes (free included) each Cam4DOcc task predicts
 TASK_CLASSES: dict[str, int] = {
@@ -291,6 +294,12 @@ class Config(_Strict):
             # OCFNet is defined on ResNet50; other backbones would not be the baseline (with
             # occupancy in there is no image side, so no backbone to speak of)
             raise ValueError("model.architecture='ocfnet' requires model.backbone='r50'")
+        voxel_stages = self.train.checkpoint_stages & VOXEL_STAGES
+        if self.model.architecture == "ocfnet" and voxel_stages:
+            raise ValueError(
+                f"train.activation_checkpointing={self.train.activation_checkpointing!r} recomputes "
+                f"{', '.join(sorted(voxel_stages))}, which model.architecture='ocfnet' does not have: "
+                f"list only {sorted(IMAGE_STAGES)}")
         return self
 
     def to_flat_dict(self) -> dict[str, Any]:

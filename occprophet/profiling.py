@@ -29,6 +29,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from .config import Config
 from .data.batch import random_batch
 from .model import build_model
+from .train.model_setup import build_training_model
 from .train.optim import build_optimizer
 
 #: component -> module-path fragments that belong to it (first match wins, in this order)
@@ -70,7 +71,7 @@ def component_of(path: str) -> str:
 def count_flops(cfg: Config, device: str = "meta", batch_size: int = 1) -> tuple[int, dict[str, int]]:
     """Total forward FLOPs and FLOPs per component for one batch (inference forward)."""
     with torch.device(device):
-        model = build_model(cfg)
+        model = build_model(cfg.model, cfg.grid, cfg.cameras)
     model.eval()
     batch = random_batch(cfg, batch_size, device=device)
     counter = _flop_counter()
@@ -98,7 +99,7 @@ def count_flops(cfg: Config, device: str = "meta", batch_size: int = 1) -> tuple
 def count_parameters(cfg: Config) -> tuple[int, int, dict[str, int]]:
     """(trainable, all, trainable per component); built on meta, so free at any size."""
     with torch.device("meta"):
-        model = build_model(cfg)
+        model = build_model(cfg.model, cfg.grid, cfg.cameras)
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
     everything = sum(p.numel() for p in model.parameters())
     per: dict[str, int] = defaultdict(int)
@@ -203,7 +204,8 @@ def measure(cfg: Config, device: str | None = None, iters: int = 3, warmup: int 
     """
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     torch.manual_seed(cfg.train.seed)
-    model = build_model(cfg).to(dev)
+    model, criterion = build_training_model(cfg)
+    model.to(dev)
     batch = random_batch(cfg, cfg.train.batch_size, device=dev)
     out: dict[str, Any] = {"device": str(dev) if dev.type != "cuda" else torch.cuda.get_device_name(dev),
                            "precision": cfg.train.precision, "batch_size": cfg.train.batch_size,
@@ -240,7 +242,7 @@ def measure(cfg: Config, device: str | None = None, iters: int = 3, warmup: int 
 
         def step() -> None:
             optimizer.zero_grad(set_to_none=True)
-            losses = model.loss(model(batch), batch)
+            losses = criterion(model(batch), batch)
             losses["loss"].backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
             optimizer.step()

@@ -348,7 +348,7 @@ def test_occupancy_input_reads_no_image(scratch, export_root):
     from occprophet.model import build_model
 
     batch = collate([sample, ds[2]])
-    assert build_model(cfg)(batch)["occupancy"].shape[:2] == (2, cfg.model.output_frames)
+    assert build_model(cfg.model, cfg.grid, cfg.cameras)(batch)["occupancy"].shape[:2] == (2, cfg.model.output_frames)
 
 
 def test_missing_label_file(scratch):

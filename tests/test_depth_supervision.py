@@ -8,7 +8,7 @@ import torch
 from occprophet.config import load_config
 from occprophet.data import build_dataset, collate
 from occprophet.data.batch import random_batch
-from occprophet.model import build_model
+from occprophet.train.model_setup import build_training_model
 from occprophet.model.losses import (
     DepthBins, LossWeights, depth_bin_targets, depth_loss, downsample_min_depth, total_loss,
 )
@@ -92,11 +92,11 @@ def test_random_batch_depth_key():
     assert "depth" not in random_batch(on, 2, depth=False)
 
 
-def _forward_and_grads(model, batch, part):
+def _forward_and_grads(model, criterion, batch, part):
     torch.manual_seed(0)  # the same dropout masks in every call
     model.zero_grad(set_to_none=True)
     out = model(batch)
-    losses = model.loss(out, batch)
+    losses = criterion(out, batch)
     sum(losses[k] for k in part).backward()
     return out, losses
 
@@ -105,13 +105,14 @@ def test_depth_gradient_reaches_depth_net_only_when_weighted():
     on_cfg = load_config("cpu-smoke", {"loss.depth_weight": 3.0})
     off_cfg = load_config("cpu-smoke")
     torch.manual_seed(0)
-    on = build_model(on_cfg).train()
-    off = build_model(off_cfg).train()
+    on, on_criterion = build_training_model(on_cfg)
+    off, off_criterion = build_training_model(off_cfg)
+    on.train(), off.train()
     off.load_state_dict(on.state_dict())
     batch = random_batch(on_cfg, 1, seed=3)  # has depth targets
     depth_head = on.lift.depth_net.depth_conv
 
-    out, losses = _forward_and_grads(on, batch, ["loss_depth"])
+    out, losses = _forward_and_grads(on, on_criterion, batch, ["loss_depth"])
     h, w = on.lift.feat_size
     assert out["depth"].shape == (1, on_cfg.model.past_frames, on_cfg.cameras.num_cameras,
                                   on_cfg.model.depth_bins, h, w)
@@ -124,9 +125,9 @@ def test_depth_gradient_reaches_depth_net_only_when_weighted():
     assert all(p.grad is None or (p.grad == 0).all() for p in on.lift.depth_net.context_conv.parameters())
     assert all(p.grad is None for p in on.voxel_net.parameters())
 
-    _, on_losses = _forward_and_grads(on, batch, ["loss_occupancy", "loss_flow"])
+    _, on_losses = _forward_and_grads(on, on_criterion, batch, ["loss_occupancy", "loss_flow"])
     reference = [p.grad.clone() for p in depth_head.parameters()]
-    out_off, off_losses = _forward_and_grads(off, batch, ["loss"])
+    out_off, off_losses = _forward_and_grads(off, off_criterion, batch, ["loss"])
     assert "depth" not in out_off and set(off_losses) == {"loss", "loss_occupancy", "loss_flow"}
     assert float(off_losses["loss"]) == pytest.approx(
         float(on_losses["loss_occupancy"] + on_losses["loss_flow"]), rel=1e-5)
@@ -138,9 +139,9 @@ def test_depth_gradient_reaches_depth_net_only_when_weighted():
 def test_depth_loss_is_fp32_under_bf16_image_side():
     cfg = load_config("cpu-smoke", {"loss.depth_weight": 3.0, "train.precision": "bf16"})
     torch.manual_seed(0)
-    model = build_model(cfg).train()
+    model, criterion = build_training_model(cfg)
     batch = random_batch(cfg)
-    losses = model.loss(model(batch), batch)  # the lift (and its softmax) ran under CPU bf16 autocast
+    losses = criterion(model.train()(batch), batch)  # the lift (and its softmax) ran under CPU bf16 autocast
     assert losses["loss_depth"].dtype == torch.float32 and torch.isfinite(losses["loss_depth"])
     losses["loss"].backward()
     assert torch.isfinite(model.lift.depth_net.depth_conv[-1].weight.grad).all()
@@ -158,8 +159,8 @@ def test_synthetic_batch_depth_loss_and_backward():
                                      m.depth_start, m.depth_step, m.depth_bins)
     assert valid.float().mean() > 0.5 and index[valid].unique().numel() > m.depth_bins // 2
     torch.manual_seed(0)
-    model = build_model(cfg).train()
-    losses = model.loss(model(batch), batch)
+    model, criterion = build_training_model(cfg)
+    losses = criterion(model.train()(batch), batch)
     assert torch.isfinite(losses["loss_depth"]) and losses["loss_depth"] > 0
     losses["loss"].backward()
     assert model.lift.depth_net.depth_conv[-1].weight.grad.abs().sum() > 0

@@ -129,7 +129,7 @@ def test_compare_with_baselines_one_pass(smoke, monkeypatch, tmp_path):
     torch.manual_seed(0)
     from occprophet.model import build_model
 
-    model = build_model(smoke)
+    model = build_model(smoke.model, smoke.grid, smoke.cameras)
     reads, forwards = [], []
     real_build = evaluate_mod.build_dataset
 

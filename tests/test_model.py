@@ -7,6 +7,7 @@ import torch
 from occprophet.config import load_config
 from occprophet.data.batch import random_batch
 from occprophet.model import build_model
+from occprophet.train.model_setup import build_training_model
 from occprophet.sweep.spec import COMPONENT_VARIANTS
 from occprophet.model.losses import occupancy_loss
 from occprophet.train.optim import build_optimizer, build_scheduler, class_weight_at, lr_factor
@@ -26,10 +27,10 @@ VARIANTS = (
 
 def _step(cfg, batch):
     torch.manual_seed(0)
-    model = build_model(cfg)
+    model, criterion = build_training_model(cfg)
     model.train()
     out = model(batch)
-    losses = model.loss(out, batch)
+    losses = criterion(out, batch)
     losses["loss"].backward()
     return model, out, losses
 
@@ -66,12 +67,12 @@ def test_gradient_reaches_every_trainable_parameter_nonzero():
     cfg = load_config("cpu-smoke", {"model.backbone": "r34-dcn-gc"})
     batch = random_batch(cfg, batch_size=2)
     torch.manual_seed(0)
-    model = build_model(cfg)
+    model, criterion = build_training_model(cfg)
     model.train()
     optimizer = build_optimizer(model, cfg.train)
     for _ in range(2):
         optimizer.zero_grad()
-        model.loss(model(batch), batch)["loss"].backward()
+        criterion(model(batch), batch)["loss"].backward()
         if _ == 0:
             optimizer.step()
     exempt = _zero_gradient_by_construction(model)
@@ -107,7 +108,7 @@ def test_same_seed_same_result_and_different_seed_differs():
     assert torch.equal(out_a["occupancy"], out_b["occupancy"])
     assert loss_a["loss"].item() == loss_b["loss"].item()
     torch.manual_seed(1)
-    other = build_model(cfg)
+    other = build_model(cfg.model, cfg.grid, cfg.cameras)
     assert not torch.equal(other(batch)["occupancy"], out_a["occupancy"])
 
 
@@ -115,7 +116,7 @@ def test_warp_changes_past_frames_only_when_ego_moves():
     cfg = load_config("cpu-smoke")
     batch = random_batch(cfg, batch_size=1)
     torch.manual_seed(0)
-    model = build_model(cfg).eval()
+    model = build_model(cfg.model, cfg.grid, cfg.cameras).eval()
     static = dict(batch, ego_motion=torch.eye(4).expand_as(batch["ego_motion"]).clone())
     with torch.no_grad():
         moving_out = model(batch)["occupancy"]
@@ -125,7 +126,7 @@ def test_warp_changes_past_frames_only_when_ego_moves():
 
 def test_backbone_lr_groups_and_schedule():
     cfg = load_config("cpu-smoke")
-    model = build_model(cfg)
+    model = build_model(cfg.model, cfg.grid, cfg.cameras)
     optimizer = build_optimizer(model, cfg.train)
     lrs = {g["name"]: g["lr"] for g in optimizer.param_groups}
     assert lrs["backbone"] == pytest.approx(cfg.train.lr * cfg.train.backbone_lr_mult)
@@ -166,11 +167,11 @@ def test_class_weight_anneals_over_the_run_and_changes_the_loss():
     cfg = load_config("cpu-smoke")
     batch = random_batch(cfg, seed=3)
     torch.manual_seed(0)
-    model = build_model(cfg)
+    model, criterion = build_training_model(cfg)
     out = model(batch)
-    configured = model.loss(out, batch)["loss_occupancy"].item()
-    assert model.loss(out, batch, cfg.loss.class_weight)["loss_occupancy"].item() == pytest.approx(configured)
+    configured = criterion(out, batch)["loss_occupancy"].item()
+    assert criterion(out, batch, cfg.loss.class_weight)["loss_occupancy"].item() == pytest.approx(configured)
     slots = out["occupancy"].shape[1]
     direct = cfg.loss.occupancy_weight * occupancy_loss(out["occupancy"], batch["occupancy"][:, -slots:], 2.0)
-    assert model.loss(out, batch, 2.0)["loss_occupancy"].item() == pytest.approx(direct.item())
+    assert criterion(out, batch, 2.0)["loss_occupancy"].item() == pytest.approx(direct.item())
     assert direct.item() != pytest.approx(configured)

@@ -146,3 +146,21 @@ def test_bad_widths_rejected():
         OCFNetForecaster(**{**TINY, "fpn_channels": 8})  # 8 channels cannot split over 6 frames
     with pytest.raises(ValueError, match="expected"):
         OCFNetForecaster(**TINY)(torch.zeros(1, 2, TINY["in_channels"], *GRID))
+
+
+def test_recompute_stages_of_the_voxel_part_are_refused_naming_the_key():
+    """OCFNet has no observer / forecaster / refiner / heads stages: asking to recompute them
+    (a list or ``true``) is a config error naming the key; the image side's stages apply."""
+    from occprophet.config import ConfigError, load_config
+    from occprophet.train.model_setup import build_training_model
+
+    ocfnet = {"model.architecture": "ocfnet", "model.backbone": "r50"}
+    for stages in (["image_encoder", "observer"], True):
+        with pytest.raises(ConfigError, match=r"train\.activation_checkpointing.*observer"):
+            load_config("cpu-smoke", {**ocfnet, "train.activation_checkpointing": stages})
+    cfg = load_config("cpu-smoke", {**ocfnet, "train.activation_checkpointing": ["image_encoder", "lift"]})
+    with torch.device("meta"):
+        model, _ = build_training_model(cfg)
+    assert model.image_encoder.trunk.checkpoint_blocks and model.lift.checkpoint
+    with pytest.raises(ValueError, match="no stage heads"):
+        model.set_activation_checkpointing(frozenset({"heads"}))

@@ -62,7 +62,7 @@ def test_stage_shapes_at_paper_size():
     """Every stage's output shape at paper size, against the official code's (meta device)."""
     cfg = load_config("paper-nuscenes")
     with torch.device("meta"):
-        model = build_model(cfg)
+        model = build_model(cfg.model, cfg.grid, cfg.cameras)
     shapes = {}
 
     def hook(name):

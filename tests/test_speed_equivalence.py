@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from occprophet.config import load_config
 from occprophet.data.batch import random_batch
 from occprophet.model import build_model
+from occprophet.train.model_setup import build_training_model
 from occprophet.model.e4a import E4A, padded_size
 from occprophet.model.layers import batch_norm_to_group_norm, fold_time
 from occprophet.model.taf import TriplingAttentionFusion
@@ -215,7 +216,7 @@ def _model_and_motion(preset: str):
     cfg = load_config(preset)
     batch = random_batch(cfg, seed=3)
     torch.manual_seed(0)
-    model = build_model(cfg)
+    model = build_model(cfg.model, cfg.grid, cfg.cameras)
     captured = {}
     hook = model.voxel_net.register_forward_pre_hook(lambda m, args: captured.update(x=args[0]))
     with torch.no_grad():
@@ -346,7 +347,7 @@ def test_activation_checkpointing_changes_nothing_but_memory():
 def test_activation_checkpointing_config_reaches_the_stages():
     cfg = load_config("cpu-smoke", ["train.activation_checkpointing=[observer,refiner]"])
     with torch.device("meta"):
-        model = build_model(cfg)
+        model, _ = build_training_model(cfg)
     assert model.voxel_net.occupancy_branch.checkpoint_stages == {"observer", "refiner"}
     assert model.voxel_net.flow_branch.checkpoint_stages == {"observer", "refiner"}
     everything = load_config("cpu-smoke", ["train.activation_checkpointing=true"])
@@ -366,9 +367,9 @@ def test_whole_model_with_every_stage_recomputed_trains_the_same():
         cfg = load_config("cpu-smoke", [f"train.activation_checkpointing={stages}",
                                         "loss.depth_weight=1.0"])
         torch.manual_seed(0)
-        model = build_model(cfg).train()
+        model, criterion = build_training_model(cfg)
         batch = random_batch(cfg, 1, seed=3)
-        losses = model.loss(model(batch), batch)
+        losses = criterion(model.train()(batch), batch)
         losses["loss"].backward()
         results.append([losses["loss"].detach(), losses["loss_depth"].detach(),
                         *[p.grad for p in model.parameters() if p.requires_grad],

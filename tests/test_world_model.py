@@ -25,7 +25,7 @@ OCCUPANCY = {"model.input": "occupancy"}
 def _model_and_batch(overrides=OCCUPANCY, preset="cpu-smoke", seed=3):
     cfg = load_config(preset, overrides)
     torch.manual_seed(0)
-    return cfg, build_model(cfg).eval(), random_batch(cfg, batch_size=2, seed=seed)
+    return cfg, build_model(cfg.model, cfg.grid, cfg.cameras).eval(), random_batch(cfg, batch_size=2, seed=seed)
 
 
 def _forecast(model, batch):
@@ -69,7 +69,8 @@ def test_no_image_side_is_built_and_profile_reports_what_exists():
     cfg, model, batch = _model_and_batch()
     names = {name for name, _ in model.named_children()}
     assert "image_encoder" not in names and "lift" not in names
-    camera = build_model(load_config("cpu-smoke"))
+    smoke = load_config("cpu-smoke")
+    camera = build_model(smoke.model, smoke.grid, smoke.cameras)
     assert (sum(p.numel() for p in model.parameters())
             < sum(p.numel() for p in camera.voxel_net.parameters()))   # fewer input channels
     report = profile(cfg)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -233,3 +233,33 @@ def total_loss(outputs: Mapping[str, torch.Tensor], batch: Mapping[str, torch.Te
         losses["loss"] = losses["loss"] + loss_depth
         losses["loss_depth"] = loss_depth
     return losses
+
+
+class Criterion:
+    """The training loss as one object: :func:`total_loss` with the configured weights.
+
+    Built from ``cfg.loss`` (:meth:`from_config`); the model never holds it.  ``needs_depth``:
+    the model must return its depth distribution (``OccupancyForecaster.return_depth``).
+    """
+
+    def __init__(self, weights: LossWeights = LossWeights(), depth_bins: DepthBins = DepthBins()):
+        self.weights, self.depth_bins = weights, depth_bins
+
+    @classmethod
+    def from_config(cls, loss, model) -> Criterion:
+        """From ``cfg.loss`` and ``cfg.model`` (whose lift defines the depth bins)."""
+        return cls(LossWeights(loss.occupancy_weight, loss.flow_weight, loss.class_weight,
+                               depth=loss.depth_weight),
+                   DepthBins(model.depth_start, model.depth_step, model.image_stride))
+
+    @property
+    def needs_depth(self) -> bool:
+        return self.weights.depth > 0
+
+    def __call__(self, outputs: Mapping[str, torch.Tensor], batch: Mapping[str, torch.Tensor],
+                 class_weight: float | None = None) -> dict[str, torch.Tensor]:
+        """The loss terms; ``class_weight`` overrides the configured one (its annealing)."""
+        weights = self.weights
+        if class_weight is not None:
+            weights = replace(weights, class_weight=class_weight)
+        return total_loss(outputs, batch, weights, self.depth_bins)

@@ -19,12 +19,11 @@ Use :func:`build_model` (one public builder); variants are config fields, not su
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 
 import torch
 from torch import nn
 
-from ..config import Config, ModelConfig
+from ..config import IMAGE_STAGES, VOXEL_STAGES, CameraConfig, GridConfig, ModelConfig
 from ..data.batch import observed_occupancy
 from ..geometry import past_to_present, pose_channels, warp_to_present
 from .branch import ForecastBranch
@@ -32,20 +31,17 @@ from .heads import FlowHead, OccupancyHead
 from .image_encoder import ImageEncoder
 from .layers import batch_norm_to_group_norm, run_checkpointed
 from .lift import LiftSplat
-from .losses import DepthBins, LossWeights, total_loss
 from .occupancy_input import OccupancyInput
 from .ocfnet import OCFNetForecaster
 from .variants import representation_factory
 
 POSE_CHANNELS = 6
-_AUTOCAST_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
 
 
 class DualBranchPredictor(nn.Module):
     """OccProphet's voxel part: F_motion -> {occupancy logits, flow} on the feature grid."""
 
-    def __init__(self, m: ModelConfig, in_channels: int, feature_shape: tuple[int, int, int],
-                 checkpoint_stages: frozenset[str] = frozenset()) -> None:
+    def __init__(self, m: ModelConfig, in_channels: int, feature_shape: tuple[int, int, int]) -> None:
         super().__init__()
         factory = representation_factory(m, feature_shape)
 
@@ -53,13 +49,19 @@ class DualBranchPredictor(nn.Module):
             return ForecastBranch(in_channels, m.voxel_channels, m.past_frames, m.output_frames,
                                   observer=m.observer, forecaster=m.forecaster, refiner=m.refiner,
                                   forecaster_kernel_size=m.forecaster_kernel_size,
-                                  representation_factory=factory,
-                                  checkpoint_stages=checkpoint_stages)
+                                  representation_factory=factory)
 
         self.occupancy_branch, self.flow_branch = branch(), branch()
-        self.checkpoint_stages = frozenset(checkpoint_stages)
+        self.checkpoint_stages: frozenset[str] = frozenset()
         self.occupancy_head = OccupancyHead(m.voxel_channels, m.num_classes)
         self.flow_head = FlowHead(m.voxel_channels)
+
+    def set_checkpoint_stages(self, stages: frozenset[str]) -> None:
+        """Recompute these of ``VOXEL_STAGES`` (the branches' stages, the heads) in the backward
+        pass."""
+        self.checkpoint_stages = frozenset(stages)
+        for branch in (self.occupancy_branch, self.flow_branch):
+            branch.checkpoint_stages = self.checkpoint_stages - {"heads"}
 
     def forward(self, motion: torch.Tensor) -> dict[str, torch.Tensor]:
         heads = "heads" in self.checkpoint_stages
@@ -75,44 +77,41 @@ class OccupancyForecaster(nn.Module):
 
     ``forward(batch)`` reads the batch contract (``occprophet.data.batch``) and returns
     ``{"occupancy": (B, T', K, X', Y', Z') logits, "flow": (B, T', 3, X', Y', Z')}`` at the
-    feature grid; slot 1 is the present, slots 2.. the future frames.  With
-    ``loss.depth_weight > 0`` it also returns ``"depth"`` (B, T, N, D, h, w): the lift's depth
-    *probabilities* (softmax over the D bins; bf16 where the image side's autocast keeps softmax
-    in bf16, e.g. on CPU -- the depth loss casts to fp32) for the depth loss.  With
-    ``model.input: occupancy`` it reads the observed labels instead of the cameras.
+    feature grid; slot 1 is the present, slots 2.. the future frames.  With ``return_depth``
+    it also returns ``"depth"`` (B, T, N, D, h, w): the lift's depth *probabilities* (softmax
+    over the D bins; bf16 where the image side's autocast keeps softmax in bf16, e.g. on CPU --
+    the depth loss casts to fp32) for the depth loss.  With ``model.input: occupancy`` it reads
+    the observed labels instead of the cameras.
+
+    Built from what the network is (model, grid, cameras); how it is trained is set by the
+    training side (``occprophet.train.model_setup``): ``image_autocast``, ``return_depth`` and
+    :meth:`set_activation_checkpointing`, all off by default.
     """
 
-    def __init__(self, cfg: Config) -> None:
+    def __init__(self, m: ModelConfig, g: GridConfig, cameras: CameraConfig) -> None:
         super().__init__()
-        m, g = cfg.model, cfg.grid
         self.past_frames, self.uses_cameras = m.past_frames, m.uses_cameras
         self.grid_lower, self.voxel_size = g.lower, (g.feature_voxel,) * 3
         self.warp_mode = m.warp_mode
-        self.loss_weights = LossWeights(cfg.loss.occupancy_weight, cfg.loss.flow_weight,
-                                        cfg.loss.class_weight, depth=cfg.loss.depth_weight)
-        self.depth_bins = DepthBins(m.depth_start, m.depth_step, m.image_stride)
         #: autocast dtype of the 2-D part (voxel modules, heads and losses stay fp32, as upstream)
-        self.image_autocast = _AUTOCAST_DTYPES.get(cfg.train.precision)
-        #: ``train.activation_checkpointing``: stages recomputed in the backward pass
-        self.checkpoint_stages = cfg.train.checkpoint_stages
+        self.image_autocast: torch.dtype | None = None
+        #: also return the lift's depth distribution (what a depth loss supervises)
+        self.return_depth = False
 
         if m.uses_cameras:
             self.image_encoder = ImageEncoder(m.backbone, m.fpn_channels, m.image_stride,
                                               m.pretrained)
             self.lift = LiftSplat(
                 self.image_encoder.out_channels, m.depth_mid_channels, m.lift_channels,
-                m.depth_start, m.depth_stop, m.depth_step, cfg.cameras.image_size, m.image_stride,
+                m.depth_start, m.depth_stop, m.depth_step, cameras.image_size, m.image_stride,
                 g.lower, self.voxel_size, g.feature_shape)
-            self.image_encoder.trunk.checkpoint_blocks = "image_encoder" in self.checkpoint_stages
-            self.lift.checkpoint = "lift" in self.checkpoint_stages
             voxel_channels = m.lift_channels
         else:
             self.occupancy_input = OccupancyInput(m.num_classes, g.feature_stride)
             voxel_channels = self.occupancy_input.out_channels
         motion_channels = voxel_channels + POSE_CHANNELS
         if m.architecture == "occprophet":
-            self.voxel_net = DualBranchPredictor(m, motion_channels, g.feature_shape,
-                                                 self.checkpoint_stages)
+            self.voxel_net = DualBranchPredictor(m, motion_channels, g.feature_shape)
         else:
             self.voxel_net = OCFNetForecaster(
                 motion_channels, m.past_frames, m.output_frames, m.num_classes,
@@ -150,17 +149,30 @@ class OccupancyForecaster(nn.Module):
         with self._image_autocast(images):
             feats = self.image_encoder(images.flatten(0, 2))            # (BTN, Cf, h, w)
             feats = feats.unflatten(0, (b, t, n))                       # (B, T, N, Cf, h, w)
-            lifted = self.lift(feats, *geometry, return_depth=self.loss_weights.depth > 0)
+            lifted = self.lift(feats, *geometry, return_depth=self.return_depth)
         voxels, depth = lifted if isinstance(lifted, tuple) else (lifted, None)
         return voxels.float(), depth
 
-    def loss(self, outputs: dict[str, torch.Tensor], batch: dict,
-             class_weight: float | None = None) -> dict[str, torch.Tensor]:
-        """The training loss; ``class_weight`` overrides the configured one (its annealing)."""
-        weights = self.loss_weights
-        if class_weight is not None:
-            weights = dataclasses.replace(weights, class_weight=class_weight)
-        return total_loss(outputs, batch, weights, self.depth_bins)
+    def set_activation_checkpointing(self, stages: frozenset[str]) -> None:
+        """Recompute these stages (``CheckpointStage`` names) in the backward pass instead of
+        keeping their activations; ValueError for a stage this model does not have."""
+        missing = set(stages) - self.recompute_stages
+        if missing:
+            raise ValueError(f"this model has no stage {', '.join(sorted(missing))} to recompute; "
+                             f"it has {', '.join(sorted(self.recompute_stages))}")
+        if self.uses_cameras:
+            self.image_encoder.trunk.checkpoint_blocks = "image_encoder" in stages
+            self.lift.checkpoint = "lift" in stages
+        if isinstance(self.voxel_net, DualBranchPredictor):
+            self.voxel_net.set_checkpoint_stages(frozenset(stages) - IMAGE_STAGES)
+
+    @property
+    def recompute_stages(self) -> frozenset[str]:
+        """The stages :meth:`set_activation_checkpointing` takes; the image side's also without
+        cameras (``activation_checkpointing: true`` names them; there is nothing to recompute)."""
+        if isinstance(self.voxel_net, DualBranchPredictor):
+            return IMAGE_STAGES | VOXEL_STAGES
+        return IMAGE_STAGES
 
     def _image_autocast(self, like: torch.Tensor):
         if self.image_autocast is None or like.device.type == "meta":
@@ -179,6 +191,7 @@ class OccupancyForecaster(nn.Module):
         ]
 
 
-def build_model(cfg: Config) -> OccupancyForecaster:
-    """The one public model builder: OccProphet or OCFNet, per ``cfg.model``."""
-    return OccupancyForecaster(cfg)
+def build_model(model: ModelConfig, grid: GridConfig, cameras: CameraConfig) -> OccupancyForecaster:
+    """The one public model builder: OccProphet or OCFNet, per ``model`` (``cfg.model``), on
+    ``cfg.grid`` seen by ``cfg.cameras``."""
+    return OccupancyForecaster(model, grid, cameras)

@@ -4,5 +4,6 @@
 * :mod:`.worker`: the function every Ray Train worker runs around them (restore, report, track);
 * :mod:`.driver`: checks, Ray, ``TorchTrainer.fit`` and the run's summary;
 * :mod:`.run_spec`: how and where a run executes, typed, from the CLI to the workers;
+* :mod:`.model_setup`: the criterion, mixed precision and activation recompute of the model;
 * :mod:`.optim` (the official recipe), :mod:`.resources`, :mod:`.preflight`, :mod:`.failures`.
 """

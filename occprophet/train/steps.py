@@ -26,10 +26,10 @@ from ..data import build_dataset, collate
 from ..data.batch import to_device
 from ..data.sampler import ShardedEpochSampler
 from ..metric_keys import SCORE_METRIC, VAL, VAL_LOSS, VAL_LOSS_OCCUPANCY  # noqa: F401 - SCORE_METRIC: its old home
-from ..model import build_model
 from ..scoring import MODEL, score
 from ..storage import local_copy
 from .errors import CheckpointError
+from .model_setup import build_training_model
 from .optim import build_optimizer, build_scheduler, class_weight_at
 
 CHECKPOINT_FORMAT = 1
@@ -84,7 +84,7 @@ class TrainRunner:
     """One worker's share of a training run.
 
     ``wrap`` turns the bare model into its distributed form (DDP through Ray's
-    ``prepare_model``); the bare model stays reachable as ``self.model`` for losses,
+    ``prepare_model``); the bare model stays reachable as ``self.model`` for validation,
     parameter groups and checkpoints.
     """
 
@@ -95,7 +95,7 @@ class TrainRunner:
         t = cfg.train
         # identical initial weights on every rank, different dropout/augmentation streams
         torch.manual_seed(t.seed)
-        self.model = build_model(cfg)
+        self.model, self.criterion = build_training_model(cfg)
         if self.world_size > 1 and self.device.type == "cuda":
             # SyncBN as upstream; torch supports it on GPUs only, so CPU (gloo) DDP keeps
             # per-worker BatchNorm statistics
@@ -159,7 +159,7 @@ class TrainRunner:
         batch = to_device(batch, self.device)
         self.optimizer.zero_grad(set_to_none=True)
         class_weight = class_weight_at(self.state.step, self.total_steps, self.cfg.loss)
-        losses = self.model.loss(self.net(batch), batch, class_weight)
+        losses = self.criterion(self.net(batch), batch, class_weight)
         self.scaler.scale(losses["loss"]).backward()
         self.scaler.unscale_(self.optimizer)
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), t.grad_clip)
@@ -193,7 +193,7 @@ class TrainRunner:
         # the bare model: no DDP hooks needed without backward
         scores = score(self.cfg, zip(sampler, self._loader(self.val_set, sampler, 1)), [MODEL],
                        model=self.model, device=self.device, keep_example=keep_example,
-                       criterion=lambda out, batch: self.model.loss(out, batch, class_weight))
+                       criterion=lambda out, batch: self.criterion(out, batch, class_weight))
         scores.reduce_()
         values = {VAL + k: v for k, v in scores.metrics[MODEL].compute().items()}
         losses = scores.mean_losses()
@@ -317,7 +317,8 @@ def load_model(directory: str | Path, device: str | torch.device = "cpu"):
             # a download: name what the user gave, not the temporary directory
             raise CheckpointError(str(err).replace(str(local), str(directory))) from None
     cfg = Config.model_validate(meta["config"])
-    model = build_model(cfg)
+    # at the training precision: scored as the in-training validation scored it
+    model, _ = build_training_model(cfg)
     try:
         model.load_state_dict(state["model"])
     except RuntimeError as err:

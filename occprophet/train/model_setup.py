@@ -1,0 +1,36 @@
+"""What training adds to a bare model: the criterion, mixed precision and activation recompute.
+
+The model is built from what the network is (``cfg.model``, ``cfg.grid``, ``cfg.cameras``);
+``cfg.loss`` and ``cfg.train``'s ``precision`` / ``activation_checkpointing`` reach it only here.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ..config import Config
+from ..model import OccupancyForecaster, build_model
+from ..model.losses import Criterion
+
+#: ``train.precision`` -> autocast dtype of the image side (fp32: none)
+AUTOCAST_DTYPES = {"bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+def prepare_for_training(model: OccupancyForecaster, cfg: Config) -> Criterion:
+    """Set ``model`` up as ``cfg.train`` trains it and return ``cfg.loss``'s criterion.
+
+    The image side runs under autocast at ``train.precision``, ``train.activation_checkpointing``
+    names the stages recomputed in the backward pass, and the model returns its depth
+    distribution when the criterion supervises it.
+    """
+    criterion = Criterion.from_config(cfg.loss, cfg.model)
+    model.image_autocast = AUTOCAST_DTYPES.get(cfg.train.precision)
+    model.set_activation_checkpointing(cfg.train.checkpoint_stages)
+    model.return_depth = criterion.needs_depth
+    return criterion
+
+
+def build_training_model(cfg: Config) -> tuple[OccupancyForecaster, Criterion]:
+    """(model, criterion) of ``cfg``, the model prepared as :func:`prepare_for_training` says."""
+    model = build_model(cfg.model, cfg.grid, cfg.cameras)
+    return model, prepare_for_training(model, cfg)
