@@ -17,8 +17,9 @@ import yaml
 
 from .cli_data import add_data_verb
 from .cli_help import EPILOG, MLFLOW_URI_HELP, PRODUCT, VerbParser, add_config_args, add_verb, log
+from .cli_run import add_run_flags, add_sweep_run_flags, given_run_fields, run_spec, sweep_settings
 from .config import ConfigError, list_presets, load_config, preset_description
-from .demo import DEMO_NOMINAL_MINUTES, demo_schedule  # noqa: F401 - demo_schedule: tests import it here
+from .demo import DEMO_MAX_WORKERS, DEMO_NOMINAL_MINUTES, demo_schedule  # noqa: F401 - demo_schedule: tests import it here
 
 
 def cmd_presets(args: argparse.Namespace) -> int:
@@ -109,52 +110,23 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     if args.minutes is not None and (args.max_steps is not None or args.epochs is not None):
         raise ValueError("--minutes sets the schedule itself; drop --max-steps / --epochs")
-    if args.workers is None:
-        args.workers = max(1, min(2, os.cpu_count() or 1))
-    return run_demo(args.preset, _train_overrides(args), args.minutes, _run_spec(args), log=log)
+    spec = run_spec(args)
+    if "workers" not in given_run_fields(args):
+        spec = spec.model_copy(update={"workers": max(1, min(DEMO_MAX_WORKERS, os.cpu_count() or 1))})
+    return run_demo(args.preset, _train_overrides(args), args.minutes, spec, log=log)
 
 
-def _add_run_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--workers", type=int, default=None,
-                   help="Ray Train workers (DDP processes) (default: train 1, demo up to 2, sweep "
-                   "the spec's)")
-    p.add_argument("--cpus-per-worker", type=float, default=1,
-                   help="CPUs Ray reserves per worker, also its torch threads (default: 1; sweep: "
-                   "the spec's)")
-    p.add_argument("--gpus-per-worker", type=float, default=0, help="GPUs per worker, 0: train on CPU (default: 0; "
-                   "sweep: the spec's)")
-    p.add_argument("--mock-gpu", action="store_true",
-                   help="request GPUs as the MOCK_GPU resource and train on CPU (CI, scheduling tests)")
-    p.add_argument("--placement-strategy", default="PACK",
-                   choices=["PACK", "SPREAD", "STRICT_PACK", "STRICT_SPREAD"],
-                   help="how the workers spread over nodes (STRICT_SPREAD: one per node)")
-    p.add_argument("--storage", default="outputs/ray", help="checkpoint root: shared dir or s3://bucket/prefix")
-    p.add_argument("--name", default=None, help="run name; same storage + name resumes")
-    p.add_argument("--mlflow-uri", default=None, help=MLFLOW_URI_HELP)
-    p.add_argument("--experiment", default="occprophet", help="MLflow experiment")
-    p.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS or local)")
-    p.add_argument("--max-failures", type=int, default=3, help="worker restarts from checkpoint")
-    p.add_argument("--verbose", action="store_true",
-                   help="also show Ray Train's INFO logs (a line per reported result)")
+def _add_run_args(p: argparse.ArgumentParser, sweep: bool = False, **shown_defaults: str) -> None:
+    """The RunSpec flags (:mod:`.cli_run`) and the schedule's length."""
+    if sweep:
+        add_sweep_run_flags(p)
+    else:
+        add_run_flags(p, shown_defaults=shown_defaults)
     length = p.add_mutually_exclusive_group()
     length.add_argument("--max-steps", type=int, default=None,
                         help="optimizer steps to train (default: the preset's schedule)")
     length.add_argument("--epochs", type=int, default=None,
                         help="epochs to train instead of --max-steps (default: the preset's)")
-
-
-def _run_spec(args: argparse.Namespace, resources: bool = True):
-    """The RunSpec of the run flags (``resources=False``: a sweep's template of every trial)."""
-    from .train.run_spec import RunSpec
-
-    spec = RunSpec(mock_gpu=args.mock_gpu, placement_strategy=args.placement_strategy,
-                   tracking_uri=args.mlflow_uri, experiment=args.experiment, address=args.address,
-                   max_failures=args.max_failures, verbose=args.verbose)
-    if not resources:
-        return spec
-    return spec.model_copy(update={"name": args.name, "workers": args.workers or 1,
-                                   "cpus_per_worker": args.cpus_per_worker,
-                                   "gpus_per_worker": args.gpus_per_worker, "storage": args.storage})
 
 
 def _train_overrides(args: argparse.Namespace) -> list[str]:
@@ -170,7 +142,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from .train.driver import format_summary, run_training
 
     cfg = load_config(args.preset, _train_overrides(args))
-    summary = run_training(cfg, _run_spec(args))
+    summary = run_training(cfg, run_spec(args))
     print(format_summary(summary))
     if args.json:
         print(json.dumps(summary, indent=2, default=str))
@@ -178,16 +150,13 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_sweep(args: argparse.Namespace) -> int:
-    from .sweep import SweepPlan, SweepSettings, load_spec, run_sweep
+    from .sweep import SweepPlan, load_spec, run_sweep
     from .sweep.report import complexity_table, format_sweep_summary, plan_rows
 
     plan = SweepPlan(spec=load_spec(args.spec), source=args.spec,
                      preset=args.preset, overrides=_train_overrides(args), only=args.only,
                      seeds=args.seeds, samples=args.samples)
-    settings = SweepSettings(
-        name=args.name, storage=args.storage, max_concurrent=args.max_concurrent,
-        resume=args.resume, workers=args.workers, cpus_per_worker=args.cpus_per_worker,
-        gpus_per_worker=args.gpus_per_worker, run=_run_spec(args, resources=False))
+    settings = sweep_settings(args, max_concurrent=args.max_concurrent, resume=args.resume)
     plan.check()
     if args.print_plan:
         print(json.dumps(plan_rows(plan), indent=2))
@@ -342,8 +311,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "preset then keeps its own schedule)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value in every trial (repeatable)")
-    _add_run_args(p)
-    p.set_defaults(storage="outputs/sweeps", cpus_per_worker=None, gpus_per_worker=None)  # None: the spec's
+    _add_run_args(p, sweep=True)
     p.add_argument("--max-concurrent", type=int, default=None,
                    help="trials at once (default: as many as the cluster's resources hold)")
     p.add_argument("--resume", action="store_true",
@@ -411,11 +379,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add_verb(sub, "demo", "quickstart main job: profile, train cpu-demo, compare baselines")
     add_config_args(p, default="cpu-demo")
-    _add_run_args(p)
+    _add_run_args(p, workers=f"one per CPU core, at most {DEMO_MAX_WORKERS}")
     p.add_argument("--minutes", type=float, default=None,
                    help=f"training budget: scales the preset's steps and validation interval "
                    f"(sized for {DEMO_NOMINAL_MINUTES} min) by MINUTES/{DEMO_NOMINAL_MINUTES}")
-    p.set_defaults(fn=cmd_demo, workers=None)
+    p.set_defaults(fn=cmd_demo)
     return parser
 
 

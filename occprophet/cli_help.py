@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from .config import list_presets
+from .train.run_spec import RunSpec
 
 PRODUCT = """OccProphet: camera-only 4D occupancy forecasting (the OccProphet paper, in plain PyTorch).
 Train it distributed on Ray Train, sweep it on Ray Tune, track every run in MLflow, and compare
@@ -71,4 +72,5 @@ def log(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-MLFLOW_URI_HELP = "tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///<cwd>/mlflow.db)"
+#: every verb's --mlflow-uri says what the run flag says
+MLFLOW_URI_HELP = RunSpec.model_fields["tracking_uri"].description

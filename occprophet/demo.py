@@ -22,6 +22,8 @@ PAPER_COMPLEXITY = {
 
 #: the wall-clock budget the demo presets' schedules are sized for (cpu-demo: 2 epochs on 2 cores)
 DEMO_NOMINAL_MINUTES = 15
+#: Ray Train workers of the demo by default: one per CPU core, up to this many
+DEMO_MAX_WORKERS = 2
 
 
 def demo_schedule(cfg, minutes: float, workers: int) -> dict[str, int]:

@@ -33,6 +33,14 @@ def test_help_shows_defaults_and_the_products_description(capsys, monkeypatch):
         main(["train", "--help"])
     train = capsys.readouterr().out
     assert "(default: cpu-demo)" in train and "(default: outputs/ray)" in train
+    # the run flags come from RunSpec: each shows its field's default
+    from occprophet.cli_run import RUN_FLAGS
+    from occprophet.train.run_spec import RunSpec
+
+    for name in RUN_FLAGS:
+        default = RunSpec.model_fields[name].default
+        if default is not None and default is not False:
+            assert f"(default: {default})" in train, name
 
 
 def test_a_misspelt_flag_after_a_verb_prints_that_verbs_usage(capsys):

@@ -124,6 +124,27 @@ def test_resources_per_trial_and_how_many_fit():
     assert fitting_trials({"CPU": 1}, {"CPU": 2.0}) == 2
 
 
+def test_a_trials_run_merges_defaults_the_specs_resources_and_the_command_line():
+    """RunSpec's defaults < the spec's resources < the given flags < what the sweep fixes."""
+    from occprophet.cli import build_parser
+    from occprophet.cli_run import sweep_settings
+    from occprophet.sweep.spec import Resources
+
+    resources = Resources(workers=4, gpus_per_worker=1)
+    args = build_parser().parse_args(["sweep", "spec.yaml", "--cpus-per-worker", "2",
+                                      "--gpus-per-worker", "0", "--name", "s1", "--mock-gpu"])
+    settings = sweep_settings(args, resume=True)
+    assert (settings.name, settings.storage, settings.resume) == ("s1", "outputs/sweeps", True)
+    assert settings.run == {"cpus_per_worker": 2, "gpus_per_worker": 0, "mock_gpu": True}
+    run = settings.trial_run(resources, storage="elsewhere")
+    assert (run.workers, run.cpus_per_worker, run.gpus_per_worker, run.mock_gpu) == (4, 2, 0, True)
+    assert run.storage == "elsewhere" and run.max_failures == RunSpec().max_failures
+    defaults = sweep_settings(build_parser().parse_args(["sweep", "spec.yaml"])).trial_run(Resources())
+    assert defaults == RunSpec()
+    with pytest.raises(ValueError, match="workers"):
+        Resources(workers=0)
+
+
 # ----------------------------------------------------------------------------- table
 
 def test_table_means_stds_and_deltas_from_mlflow_runs(tmp_path):

@@ -22,16 +22,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from ..storage import check_storage, join, list_names, read_text, resolve_storage
 from ..tracking import PARENT_TAG, RunTracker, check_tracking, find_runs, resolve_tracking_uri
 from ..train.preflight import check_data
 from ..train.resources import MOCK_GPU, format_resources, worker_resources
 from ..train.driver import RunSpec, build_trainer, init_ray, worker_env
-from ..train.run_spec import TRACKING_ERROR_KEY
+from ..train.run_spec import TRACKING_ERROR_KEY, WORKER_FIELDS
 from .report import build_table, publish_table
-from .spec import SweepPlan, SweepSpecError
+from .spec import Resources, SweepPlan, SweepSpecError
 from .tags import LABEL_TAG, PARAM_TAG_PREFIX, ROLE_TAG, SEED_TAG, STOPPED_TAG, SWEEP_TAG, VARIANT_TAG
 
 SPEC_ARTIFACT = "sweep.yaml"
@@ -40,21 +40,21 @@ SPEC_ARTIFACT = "sweep.yaml"
 class SweepSettings(BaseModel):
     """Where and how a sweep runs (the plan says what its trials train).
 
-    ``run`` is the template of every trial's Train run (tracking, Ray address, mock GPUs,
-    restarts, console); the sweep fills in each trial's name, storage and resources.  Its fields
-    may also be given flat, ``SweepSettings(tracking_uri=..., max_failures=0)``.
+    ``run``: the ``RunSpec`` fields given for every trial's Train run (tracking, Ray address,
+    mock GPUs, restarts, console, and resources over the spec's); the sweep fills in each
+    trial's name and storage.  They may also be given flat,
+    ``SweepSettings(tracking_uri=..., workers=1)``.
     """
 
     model_config = ConfigDict(extra="forbid")
 
-    name: str | None = None  # default: <spec>-<preset>-<digest of the plan>
-    storage: str = "outputs/sweeps"
+    name: str | None = Field(None, description="sweep name; same storage + name resumes "
+                             "(default: <spec>-<preset>-<digest of the plan>)")
+    storage: str = Field("outputs/sweeps", description="root of the sweep's trials: shared dir "
+                         "or s3://bucket/prefix")
     max_concurrent: int | None = Field(None, ge=1)
     resume: bool = False
-    workers: int | None = Field(None, ge=1)  # override the spec's resources
-    cpus_per_worker: float | None = Field(None, gt=0)
-    gpus_per_worker: float | None = Field(None, ge=0)
-    run: RunSpec = Field(default_factory=RunSpec)
+    run: dict[str, Any] = Field(default_factory=dict)
 
     @model_validator(mode="before")
     @classmethod
@@ -62,10 +62,19 @@ class SweepSettings(BaseModel):
         if isinstance(data, dict):
             flat = {k: data[k] for k in data if k in RunSpec.model_fields and k not in cls.model_fields}
             if flat:
-                run = data.get("run") or {}
-                run = run.model_dump() if isinstance(run, RunSpec) else dict(run)
-                data = {k: v for k, v in data.items() if k not in flat} | {"run": {**run, **flat}}
+                data = {k: v for k, v in data.items() if k not in flat} | {
+                    "run": {**data.get("run", {}), **flat}}
         return data
+
+    @field_validator("run")
+    @classmethod
+    def _valid_run_fields(cls, run: dict[str, Any]) -> dict[str, Any]:
+        return RunSpec.model_validate(run).model_dump(include=set(run))
+
+    def trial_run(self, resources: Resources, **fixed: Any) -> RunSpec:
+        """The template of every trial's run: RunSpec's defaults < the spec's ``resources`` <
+        the given ``run`` fields < ``fixed`` (what the sweep decides: storage, tracking URI)."""
+        return RunSpec(**resources.model_dump(include=set(WORKER_FIELDS)) | self.run | fixed)
 
 
 class _Runtime(BaseModel):
@@ -215,7 +224,7 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
     plan.check()  # every variant's config composes before anything starts
     spec = plan.spec
     name = settings.name or plan.default_name()
-    uri = resolve_tracking_uri(settings.run.tracking_uri)
+    uri = resolve_tracking_uri(settings.run.get("tracking_uri"))
     for cfg in _variant_configs(plan):  # on the driver, before Ray starts
         check_data(cfg)
     check_tracking(uri)
@@ -232,12 +241,7 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
                              "(check --name, --storage and the spec/overrides, which fix the name)")
 
     res = spec.resources
-    run = settings.run.model_copy(update={
-        "workers": settings.workers or res.workers,
-        "cpus_per_worker": settings.cpus_per_worker or res.cpus_per_worker,
-        "gpus_per_worker": res.gpus_per_worker if settings.gpus_per_worker is None
-        else settings.gpus_per_worker,
-        "storage": join(experiment_dir, "train_runs"), "tracking_uri": uri})
+    run = settings.trial_run(res, storage=join(experiment_dir, "train_runs"), tracking_uri=uri)
     experiment = run.experiment
     need = trial_resources(run, res.driver_cpus)
     combos = len(plan.trial_variants) * len(plan.trial_seeds) if spec.is_grid else plan.num_samples

@@ -28,6 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from ..config import Config, ConfigError, load_config, parse_override
 from ..metric_keys import SCORE_METRIC
+from ..train.run_spec import RunSpec
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
@@ -61,11 +62,14 @@ class Budget(_Strict):
 
 
 class Resources(_Strict):
-    """What one trial asks Ray for: a ``TorchTrainer`` of ``workers`` plus its small driver."""
+    """What one trial asks Ray for: a ``TorchTrainer`` of ``workers`` plus its small driver.
 
-    workers: int = Field(1, ge=1)
-    cpus_per_worker: float = Field(1, gt=0)
-    gpus_per_worker: float = Field(0, ge=0)
+    The worker fields are ``RunSpec``'s own (type, bounds, default): a trial's run starts from
+    them (:meth:`occprophet.sweep.run.SweepSettings.trial_run`)."""
+
+    workers: int = RunSpec.model_fields["workers"]
+    cpus_per_worker: float = RunSpec.model_fields["cpus_per_worker"]
+    gpus_per_worker: float = RunSpec.model_fields["gpus_per_worker"]
     # the trial's Tune function only waits on its trainer: no CPU by default, so N one-worker
     # trials fit N CPUs (Tune needs some request: it also reserves driver_memory_mb)
     driver_cpus: float = Field(0, ge=0)

@@ -22,19 +22,32 @@ class RunSpec(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    name: str | None = None  # default: <preset>-<digest of the config>
-    workers: int = Field(1, ge=1)
-    cpus_per_worker: float = Field(1, gt=0)
-    gpus_per_worker: float = Field(0, ge=0)
-    mock_gpu: bool = False  # request GPUs as the MOCK_GPU resource and train on CPU
-    placement_strategy: Literal["PACK", "SPREAD", "STRICT_PACK", "STRICT_SPREAD"] = "PACK"
-    storage: str = "outputs/ray"
-    tracking_uri: str | None = None  # default: sqlite:///<cwd>/mlflow.db
-    experiment: str = "occprophet"
-    address: str | None = None  # Ray cluster; None: RAY_ADDRESS or an embedded local Ray
-    max_failures: int = Field(3, ge=0)
+    # the descriptions are the --help of the run flags (``occprophet.cli_run``)
+    name: str | None = Field(None, description="run name; same storage + name resumes "
+                             "(default: <preset>-<digest of the config>)")
+    workers: int = Field(1, ge=1, description="Ray Train workers (DDP processes)")
+    cpus_per_worker: float = Field(1, gt=0, description="CPUs Ray reserves per worker, also its "
+                                   "torch threads")
+    gpus_per_worker: float = Field(0, ge=0, description="GPUs per worker, 0: train on CPU")
+    mock_gpu: bool = Field(False, description="request GPUs as the MOCK_GPU resource and train on "
+                           "CPU (CI, scheduling tests)")
+    placement_strategy: Literal["PACK", "SPREAD", "STRICT_PACK", "STRICT_SPREAD"] = Field(
+        "PACK", description="how the workers spread over nodes (STRICT_SPREAD: one per node)")
+    storage: str = Field("outputs/ray", description="checkpoint root: shared dir or "
+                         "s3://bucket/prefix")
+    tracking_uri: str | None = Field(None, description="MLflow tracking URI (default: "
+                                     "$MLFLOW_TRACKING_URI, else sqlite:///<cwd>/mlflow.db)")
+    experiment: str = Field("occprophet", description="MLflow experiment")
+    address: str | None = Field(None, description="Ray cluster address (default: RAY_ADDRESS or "
+                                "an embedded local Ray)")
+    max_failures: int = Field(3, ge=0, description="worker restarts from checkpoint")
     parent_run_id: str | None = None  # MLflow parent (sweeps)
     log_profile: bool = True
     system_metrics: bool = True  # MLflow system metrics (CPU, memory, GPU with pynvml)
     tags: dict[str, str] = Field(default_factory=dict)  # extra MLflow tags of the run
-    verbose: bool = False  # Ray Train's INFO logs (one line per report) on the console too
+    verbose: bool = Field(False, description="also show Ray Train's INFO logs (a line per "
+                          "reported result)")
+
+
+#: the fields that say what one run asks Ray for (a sweep spec's ``resources`` gives them too)
+WORKER_FIELDS = ("workers", "cpus_per_worker", "gpus_per_worker")
