@@ -11,6 +11,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from ..tracking.runs import DEFAULT_EXPERIMENT
+
 #: the report key in which rank 0 hands the driver the id of the MLflow run it tracks
 RUN_ID_KEY = "mlflow_run_id"
 #: and why its tracking degraded, once it has (the driver's summary says so)
@@ -37,7 +39,7 @@ class RunSpec(BaseModel):
                          "s3://bucket/prefix")
     tracking_uri: str | None = Field(None, description="MLflow tracking URI (default: "
                                      "$MLFLOW_TRACKING_URI, else sqlite:///<cwd>/mlflow.db)")
-    experiment: str = Field("occprophet", description="MLflow experiment")
+    experiment: str = Field(DEFAULT_EXPERIMENT, description="MLflow experiment")
     address: str | None = Field(None, description="Ray cluster address (default: RAY_ADDRESS or "
                                 "an embedded local Ray)")
     max_failures: int = Field(3, ge=0, description="worker restarts from checkpoint")
