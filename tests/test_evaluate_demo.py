@@ -14,10 +14,10 @@ from occprophet.cli import build_parser, demo_schedule, main
 from occprophet.config import load_config
 from occprophet.data import build_dataset, collate
 from occprophet.evaluate import (COMPARED_BASELINES, compare_with_baselines, evaluate,
-                                 format_comparison, freeze_past, save_summary, score_sources,
-                                 verdict)
+                                 format_comparison, save_summary, score_sources, verdict)
 from occprophet.metrics import OccupancyMetric
 from occprophet.metrics import predicted_labels
+from occprophet.scoring import freeze_past
 from occprophet.train.steps import TrainRunner, load_model
 
 GMO3 = ("iou_c", "iou_f", "iou_f_pooled")
@@ -129,7 +129,7 @@ def test_compare_with_baselines_one_pass(smoke, monkeypatch, tmp_path):
     torch.manual_seed(0)
     from occprophet.model import build_model
 
-    model = build_model(smoke)
+    model = build_model(smoke.model, smoke.grid, smoke.cameras)
     reads, forwards = [], []
     real_build = evaluate_mod.build_dataset
 
