@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import difflib
 import math
-from pathlib import Path
 from typing import Any, Literal, get_args
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-PRESET_DIR = Path(__file__).parent / "presets"
+from .config_files import (  # noqa: F401  (re-exported: the config's public surface)
+    PRESET_DIR, ConfigError, deep_merge, flatten, list_presets, parse_override, preset_description,
+    read_preset, set_dotted,
+)
 
 Backbone = Literal["r18", "r34", "r34-dcn-gc", "r50"]
 Representation = Literal["e4a", "bev", "tpv"]
@@ -38,10 +39,6 @@ VOXEL_STAGES = frozenset(CHECKPOINT_STAGES) - IMAGE_STAGES
 TASK_CLASSES: dict[str, int] = {
     "inflated-gmo": 2, "fine-gmo": 2, "inflated-gmo+fine-gso": 3, "fine-gmo+fine-gso": 3,
 }
-
-
-class ConfigError(ValueError):
-    """A configuration problem, with the dotted key that caused it."""
 
 
 class _Strict(BaseModel):
@@ -339,71 +336,6 @@ class Config(_Strict):
 
 # --------------------------------------------------------------------------- presets & overrides
 
-def flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in tree.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, dict):
-            out.update(flatten(value, name + "."))
-        else:
-            out[name] = value
-    return out
-
-
-def list_presets() -> list[str]:
-    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
-
-
-def _read_preset(name: str, chain: tuple[str, ...] = ()) -> dict[str, Any]:
-    path = PRESET_DIR / f"{name}.yaml"
-    if not path.is_file():
-        hint = difflib.get_close_matches(name, list_presets(), n=1)
-        raise ConfigError(
-            f"unknown preset {name!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
-            + f"; available: {', '.join(list_presets())}")
-    if name in chain:
-        raise ConfigError(f"preset {name!r}: circular base chain {' -> '.join(chain + (name,))}")
-    try:
-        tree = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: not valid YAML: {err}") from err
-    if not isinstance(tree, dict):
-        raise ConfigError(f"{path}: top level must be a mapping")
-    base = tree.pop("base", None)
-    tree.pop("description", None)
-    if base is None:
-        return tree
-    return deep_merge(_read_preset(base, chain + (name,)), tree)
-
-
-def deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
-    merged = dict(base)
-    for key, value in top.items():
-        if isinstance(value, dict) and isinstance(merged.get(key), dict):
-            merged[key] = deep_merge(merged[key], value)
-        else:
-            merged[key] = value
-    return merged
-
-
-def preset_description(name: str) -> str:
-    tree = yaml.safe_load((PRESET_DIR / f"{name}.yaml").read_text()) or {}
-    return str(tree.get("description", "")).strip()
-
-
-def parse_override(text: str) -> tuple[str, Any]:
-    """``"model.forecaster=linear"`` -> ``("model.forecaster", "linear")`` (value parsed as YAML)."""
-    if "=" not in text:
-        raise ConfigError(f"override {text!r} must look like key=value, e.g. model.backbone=r18")
-    key, raw = text.split("=", 1)
-    key = key.strip()
-    try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
-    except yaml.YAMLError:
-        value = raw
-    return key, value
-
-
 def _check_key(key: str) -> None:
     """Fail early, naming the allowed keys, for a dotted key that does not exist."""
     model: type[BaseModel] = Config
@@ -425,14 +357,6 @@ def _check_key(key: str) -> None:
     if isinstance(annotation, type) and issubclass(annotation, BaseModel):
         raise ConfigError(f"config key {key!r} is a group; set one of its fields: "
                           f"{', '.join(annotation.model_fields)}")
-
-
-def _set_dotted(tree: dict[str, Any], key: str, value: Any) -> None:
-    node = tree
-    *parents, leaf = key.split(".")
-    for part in parents:
-        node = node.setdefault(part, {})
-    node[leaf] = value
 
 
 def _format_validation_error(err: ValidationError, source: str) -> str:
@@ -461,12 +385,12 @@ def allowed_values(key: str) -> tuple[Any, ...] | None:
 
 def load_config(preset: str = "cpu-smoke", overrides: list[str] | dict[str, Any] | None = None) -> Config:
     """Compose a preset with ``key=value`` overrides and validate the result."""
-    tree = _read_preset(preset)
+    tree = read_preset(preset)
     tree["preset"] = preset
     items = overrides.items() if isinstance(overrides, dict) else map(parse_override, overrides or [])
     for key, value in items:
         _check_key(key)
-        _set_dotted(tree, key, value)
+        set_dotted(tree, key, value)
     try:
         return Config.model_validate(tree)
     except ValidationError as err:

@@ -1,0 +1,93 @@
+"""Preset files and dotted-key trees: what a configuration is composed from, before validation.
+
+A preset is ``occprophet/presets/<name>.yaml``; it may name a ``base`` preset and state only its
+differences.  These helpers read and merge the YAML trees and apply ``key=value`` overrides;
+``config.py`` validates the result.
+"""
+
+from __future__ import annotations
+
+import difflib
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+PRESET_DIR = Path(__file__).parent / "presets"
+
+
+class ConfigError(ValueError):
+    """A configuration problem, with the dotted key that caused it."""
+
+
+def flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flatten(value, name + "."))
+        else:
+            out[name] = value
+    return out
+
+
+def list_presets() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
+
+
+def read_preset(name: str, chain: tuple[str, ...] = ()) -> dict[str, Any]:
+    path = PRESET_DIR / f"{name}.yaml"
+    if not path.is_file():
+        hint = difflib.get_close_matches(name, list_presets(), n=1)
+        raise ConfigError(
+            f"unknown preset {name!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
+            + f"; available: {', '.join(list_presets())}")
+    if name in chain:
+        raise ConfigError(f"preset {name!r}: circular base chain {' -> '.join(chain + (name,))}")
+    try:
+        tree = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML: {err}") from err
+    if not isinstance(tree, dict):
+        raise ConfigError(f"{path}: top level must be a mapping")
+    base = tree.pop("base", None)
+    tree.pop("description", None)
+    if base is None:
+        return tree
+    return deep_merge(read_preset(base, chain + (name,)), tree)
+
+
+def deep_merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    merged = dict(base)
+    for key, value in top.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = deep_merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def preset_description(name: str) -> str:
+    tree = yaml.safe_load((PRESET_DIR / f"{name}.yaml").read_text()) or {}
+    return str(tree.get("description", "")).strip()
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """``"model.forecaster=linear"`` -> ``("model.forecaster", "linear")`` (value parsed as YAML)."""
+    if "=" not in text:
+        raise ConfigError(f"override {text!r} must look like key=value, e.g. model.backbone=r18")
+    key, raw = text.split("=", 1)
+    key = key.strip()
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        value = raw
+    return key, value
+
+
+def set_dotted(tree: dict[str, Any], key: str, value: Any) -> None:
+    node = tree
+    *parents, leaf = key.split(".")
+    for part in parents:
+        node = node.setdefault(part, {})
+    node[leaf] = value
