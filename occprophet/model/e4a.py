@@ -38,11 +38,42 @@ def padded_size(size: int, divisor: int) -> int:
     return max(make_divisible(size, divisor), -(-size // divisor) * divisor)
 
 
-def _border_classes(size: int, device: torch.device) -> torch.Tensor:
-    """Per position of an axis: 0 first, 1 interior, 2 last (which 3-tap neighbours exist)."""
-    classes = torch.ones(size, dtype=torch.long, device=device)
-    classes[0], classes[-1] = 0, 2
-    return classes
+def _border_slices(size: int) -> tuple[slice, slice, slice]:
+    """The positions of an axis by which 3-tap neighbours exist: first, interior, last."""
+    return slice(0, 1), slice(1, size - 1), slice(size - 1, size)
+
+
+class _BorderClassSum(torch.autograd.Function):
+    """out[n, o, x, y, z] = plane[n, cz, o, x, y] + line[n, cx, cy, o, z], c* the border class
+    (first / interior / last) of each position.
+
+    plane (N, 3, Co, X, Y), line (N, 3, 3, Co, Z) -> out (N, Co, X, Y, Z), NCDHW contiguous.
+    Written block by block (27 broadcast adds into one buffer) instead of a gather and
+    in-place slice adds: the forward writes the volume once, and the backward is two
+    reductions of the gradient with no zero-filled or cloned volume (what autograd made of
+    ``index_select`` + ``out[rows] += ...``: a third of the branch's copies and fills).
+    """
+
+    @staticmethod
+    def forward(ctx, plane, line):
+        n, _, co, x, y = plane.shape
+        z = line.shape[-1]
+        out = plane.new_empty(n, co, x, y, z)
+        for i, xs in enumerate(_border_slices(x)):
+            for j, ys in enumerate(_border_slices(y)):
+                for k, zs in enumerate(_border_slices(z)):
+                    torch.add(plane[:, k, :, xs, ys, None], line[:, i, j, :, None, None, zs],
+                              out=out[:, :, xs, ys, zs])
+        return out
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, y, z = grad.shape[2:]
+        grad_plane = torch.stack([grad[..., zs].sum(-1) for zs in _border_slices(z)], 1)
+        grad_line = torch.stack([torch.stack([grad[:, :, xs, ys].sum((2, 3))
+                                              for ys in _border_slices(y)], 1)
+                                 for xs in _border_slices(x)], 1)
+        return grad_plane, grad_line
 
 
 def upsample_conv_factored(conv: nn.Conv3d, plane: torch.Tensor,
@@ -64,26 +95,19 @@ def upsample_conv_factored(conv: nn.Conv3d, plane: torch.Tensor,
     co = w.shape[0]
     plane = F.interpolate(plane, scale_factor=2, mode="bilinear", align_corners=False)
     line = F.interpolate(line, scale_factor=2, mode="linear", align_corners=False)
-    n, _, x, y = plane.shape
-    z = line.shape[-1]
+    n = plane.shape[0]
 
     # which of the 3 taps exist, per border class (first / interior / last): (taps, classes)
     taps = torch.tensor([[0, 1, 1], [1, 1, 1], [1, 1, 0]], dtype=w.dtype, device=w.device).T
 
     # 2-D part: one conv with the 3 z-border kernels stacked on the output channels
     plane_kernels = torch.einsum("oixyz,zc->coixy", w, taps).reshape(3 * co, *w.shape[1:4])
-    plane_out = F.conv2d(plane, plane_kernels, padding=1)              # (N, 3*Co, X', Y')
-    plane_out = plane_out.view(n, 3, co, x, y).permute(0, 2, 3, 4, 1)  # (N, Co, X', Y', 3)
-    out = plane_out.index_select(-1, _border_classes(z, w.device))     # (N, Co, X', Y', Z')
+    plane_out = F.conv2d(plane, plane_kernels, padding=1).unflatten(1, (3, co))  # (N,3,Co,X',Y')
 
-    # 1-D part: one conv with the 3x3 (x, y)-border kernels stacked, added per x-border slab
+    # 1-D part: one conv with the 3x3 (x, y)-border kernels stacked on the output channels
     line_kernels = torch.einsum("oixyz,xa,yb->aboiz", w, taps, taps).reshape(9 * co, w.shape[1], 3)
-    line_out = F.conv1d(line, line_kernels, padding=1).view(n, 3, 3, co, z)  # (N, 3, 3, Co, Z')
-    line_out = line_out.index_select(2, _border_classes(y, w.device))  # (N, 3, Y', Co, Z')
-    rows = (slice(0, 1), slice(1, x - 1), slice(x - 1, x))            # x: first, interior, last
-    for i, rows_i in enumerate(rows):
-        out[:, :, rows_i] += line_out[:, i].permute(0, 2, 1, 3)[:, :, None]  # (N, Co, 1, Y', Z')
-    return out
+    line_out = F.conv1d(line, line_kernels, padding=1).view(n, 3, 3, co, -1)  # (N,3,3,Co,Z')
+    return _BorderClassSum.apply(plane_out, line_out)                  # (N, Co, X', Y', Z')
 
 
 def _factorizable(up: nn.Sequential) -> bool:
