@@ -71,11 +71,15 @@ def _build(part: str, preset: str, overrides: list[str], device: Any, seed: int)
         return model, (lambda: model.loss(model(batch), batch)["loss"]), cfg, batch
 
     branch = model.voxel_net.occupancy_branch
+    # F_motion's channels: the lifted (or, model.input occupancy, the label-fraction) voxel
+    # channels + 6 pose channels; read off the model so that older checkouts measure too
+    occupancy_input = getattr(model, "occupancy_input", None)
+    m = cfg.model
+    voxel_channels = m.lift_channels if occupancy_input is None else occupancy_input.out_channels
     del model                                  # the image side is not part of this measurement
     branch.to(device)
-    m = cfg.model
     gen = torch.Generator().manual_seed(seed)
-    motion = torch.randn(cfg.train.batch_size, m.past_frames, m.lift_channels + 6,
+    motion = torch.randn(cfg.train.batch_size, m.past_frames, voxel_channels + 6,
                          *cfg.grid.feature_shape, generator=gen).to(device)
 
     def loss():

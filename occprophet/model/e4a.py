@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import ConvNormAct, fold_time
+from .layers import ConvNormAct, conv_in_fast_layout, fold_time
 from .taf import TriplingAttentionFusion
 
 
@@ -245,7 +245,7 @@ class E4A(nn.Module):
             return block(F.pad(x, (0, pad[2], 0, pad[1], 0, pad[0])))
         reach = conv.padding[0]
         inner = [min(p, reach) for p in pad]                         # zeros the conv must see
-        x = conv(F.pad(x, (0, inner[2], 0, inner[1], 0, inner[0])))
+        x = conv_in_fast_layout(conv, F.pad(x, (0, inner[2], 0, inner[1], 0, inner[0])))
         rest = [p - i for p, i in zip(pad, inner)]
         x = F.pad(x, (0, rest[2], 0, rest[1], 0, rest[0]))           # exact zeros beyond reach
         for layer in list(block)[1:]:                                # norm, act

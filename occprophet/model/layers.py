@@ -44,6 +44,30 @@ class ConvNormAct(nn.Sequential):
             layers.append(nn.ReLU(inplace=True))
         super().__init__(*layers)
 
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        conv, *norm_act = self
+        x = conv_in_fast_layout(conv, x)
+        for layer in norm_act:
+            x = layer(x)
+        return x
+
+
+def conv_in_fast_layout(conv: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``conv(x)`` with an NCDHW result; on CPU a stride-1 3-D conv (kernel > 1) runs
+    channels-last.
+
+    Why: the contiguous CPU kernels' backward is several times slower (measured with 2 threads,
+    (9, 8 -> 8, 64x64x8): 7.6 s vs 0.35 s; (3, 70 -> 32, 128x128x11): 5.0 s vs 4.2 s), while
+    for stride 2 channels-last is no faster (slower at 8 channels); 1x1x1 convs were not
+    measured.  The result is made contiguous again because the channels-last BatchNorm /
+    GroupNorm kernels accumulate their statistics in plain fp32 sums (relative error ~1e-4 at
+    786k voxels against ~1e-7 contiguous), and the two copies cost little next to the conv.
+    """
+    if (x.device.type != "cpu" or not isinstance(conv, nn.Conv3d) or conv.stride != (1, 1, 1)
+            or conv.kernel_size == (1, 1, 1)):
+        return conv(x)
+    return conv(x.contiguous(memory_format=torch.channels_last_3d)).contiguous()
+
 
 def group_norm_groups(channels: int, max_groups: int = 32, min_group_size: int = 4) -> int:
     """Groups of the GroupNorm that replaces a BatchNorm: the most groups (<= ``max_groups``)
