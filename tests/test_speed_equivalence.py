@@ -1,8 +1,8 @@
-"""The speed-motivated layouts of TAF / E4A compute what the plain formulas compute.
+"""The speed-motivated layouts of TAF / E4A / ConvNormAct compute what the plain formulas compute.
 
-TAF writes its broadcast sum in (B, T, X, Y, Z, E) memory order (bit-identical values) and the
-E4A decoder runs its trilinear upsample and 3x3x3 conv channels-last on CPU (same function,
-different fp32 rounding).  The references below are the obvious formulas, written out here
+TAF writes its broadcast sum in (B, T, X, Y, Z, E) memory order (bit-identical values), the
+E4A decoder runs its trilinear upsample and 3x3x3 conv channels-last on CPU, and so does every
+stride-1 3-D ConvNormAct conv (same function, different fp32 rounding).  The references below are the obvious formulas, written out here
 from the modules' own submodules with plain permutes and NCDHW tensors everywhere, independent
 of the code under test.  Checks: float64 agreement to ~1e-14 (outputs, input and parameter
 gradients, train and eval mode), fp32 accuracy against that float64 run about the reference's
@@ -23,8 +23,11 @@ from occprophet.config import load_config
 from occprophet.data.batch import random_batch
 from occprophet.model import build_model
 from occprophet.model.e4a import E4A, padded_size
-from occprophet.model.layers import batch_norm_to_group_norm, fold_time
+from occprophet.model.branch import ForecastBranch
+from occprophet.model.forecaster import FORECASTER_MODES
+from occprophet.model.layers import ConvNormAct, batch_norm_to_group_norm, fold_time
 from occprophet.model.taf import TriplingAttentionFusion
+from occprophet.model.variants import REPRESENTATIONS
 
 ATOL = 1e-5
 CL = torch.channels_last_3d
@@ -49,8 +52,24 @@ def reference_taf(m: TriplingAttentionFusion, u: torch.Tensor) -> torch.Tensor:
     return out + u if m.residual else out
 
 
+@contextlib.contextmanager
+def plain_convs():
+    """ConvNormAct as the plain ``nn.Sequential`` it is: conv, norm, act, NCDHW throughout."""
+    saved = ConvNormAct.forward
+    ConvNormAct.forward = torch.nn.Sequential.forward
+    try:
+        yield
+    finally:
+        ConvNormAct.forward = saved
+
+
 def reference_e4a(m: E4A, feats: torch.Tensor) -> torch.Tensor:
     """The U-Net of E4A, NCDHW throughout, each decoder ``Sequential(upsample, conv)`` called."""
+    with plain_convs():
+        return _reference_e4a(m, feats)
+
+
+def _reference_e4a(m: E4A, feats: torch.Tensor) -> torch.Tensor:
     x, b, t = fold_time(feats)
     size = x.shape[-3:]
     pad = [padded_size(s, m.divisor) - s for s in size]
@@ -68,22 +87,25 @@ def reference_e4a(m: E4A, feats: torch.Tensor) -> torch.Tensor:
 
 @contextlib.contextmanager
 def reference_forwards():
-    """Swap the reference formulas in for TAF and E4A (the whole model then runs on them)."""
+    """Swap the reference formulas in for TAF, E4A and ConvNormAct (the whole model, BEV / TPV
+    styles and heads included, then runs on them)."""
     saved = TriplingAttentionFusion.forward, E4A.forward
     TriplingAttentionFusion.forward, E4A.forward = reference_taf, reference_e4a
     try:
-        yield
+        with plain_convs():
+            yield
     finally:
         TriplingAttentionFusion.forward, E4A.forward = saved
 
 
 def _run(module, forward, inputs, grad_out):
-    """Output, input grad and every parameter grad of one forward/backward of ``forward``."""
+    """Output, input grad and every parameter grad of one forward/backward of ``forward``
+    (``inputs`` None: ``forward`` makes its own, and there is no input grad)."""
     module.zero_grad(set_to_none=True)
-    x = inputs.detach().clone().requires_grad_()
+    x = None if inputs is None else inputs.detach().clone().requires_grad_()
     out = forward(module, x)
     out.backward(grad_out)
-    return {"output": out.detach(), "input grad": x.grad,
+    return {"output": out.detach(), **({} if x is None else {"input grad": x.grad}),
             **{f"grad {n}": p.grad for n, p in module.named_parameters() if p.grad is not None}}
 
 
@@ -129,14 +151,15 @@ def check_equivalent(module, new_forward, ref_forward, inputs, grad_out) -> None
       native AVX-512 and emulated AVX2); 16 is 4 bits of fp32's 24, while what this check is for
       (a bf16 or otherwise lossy kernel, the channels-last BatchNorm statistics) is >= 2^8 off.
     """
+    inputs64 = None if inputs is None else inputs.double()
     m64 = copy.deepcopy(module).double()
-    truth = _run(m64, ref_forward, inputs.double(), grad_out.double())
-    new64 = _run(m64, new_forward, inputs.double(), grad_out.double())
+    truth = _run(m64, ref_forward, inputs64, grad_out.double())
+    new64 = _run(m64, new_forward, inputs64, grad_out.double())
     for name, err in _errors(new64, truth).items():
         assert err < 1e-10, f"float64 {name}: relative diff {err:.3g}"
 
     smooth = smooth_activations(copy.deepcopy(module))
-    truth = _run(smooth.double(), ref_forward, inputs.double(), grad_out.double())
+    truth = _run(smooth.double(), ref_forward, inputs64, grad_out.double())
     smooth.float()
     new32 = _errors(_run(smooth, new_forward, inputs, grad_out), truth)
     ref32 = _errors(_run(smooth, ref_forward, inputs, grad_out), truth)
@@ -258,6 +281,61 @@ def test_model_matches_reference_formulas(preset):
 
     for name, err in _errors(run(False), run(True)).items():
         assert err < 1e-10, f"{preset} voxel part (float64, train) {name}: relative diff {err:.3g}"
+
+
+def _on_reference(m, x):
+    with reference_forwards():
+        return m(x)
+
+
+#: small, but every path runs: Cin != C (in-projection), X 6 and Z 3 padded for E4A (L=2)
+VARIANT_GRID = (6, 4, 3)
+
+
+@pytest.mark.numerics
+@pytest.mark.parametrize("forecaster", FORECASTER_MODES)
+@pytest.mark.parametrize("representation", sorted(REPRESENTATIONS))
+def test_branch_matches_reference_every_variant(representation, forecaster):
+    """One ForecastBranch (BatchNorm, training mode) per representation x forecaster: outputs,
+    input and parameter gradients of the fast layouts against the plain formulas."""
+    torch.manual_seed(0)
+    factory = REPRESENTATIONS[representation](
+        4, downsample_layers=2, window_size=2, channels_per_head=4,
+        **({} if representation == "e4a" else {"feature_shape": VARIANT_GRID}))
+    branch = ForecastBranch(5, 4, 3, 2, forecaster=forecaster,
+                            representation_factory=factory).train()
+    x, g = torch.randn(1, 3, 5, *VARIANT_GRID), torch.randn(1, 2, 4, *VARIANT_GRID)
+    check_equivalent(branch, lambda m, x: m(x), _on_reference, x, g)
+
+
+@pytest.mark.numerics
+@pytest.mark.parametrize("forecaster", FORECASTER_MODES)
+@pytest.mark.parametrize("representation", sorted(REPRESENTATIONS))
+def test_model_matches_reference_every_variant(representation, forecaster):
+    """The whole cpu-smoke model (world-model input, so the voxel part and heads are all there
+    is; the image side has no rewrite) per representation x forecaster, training mode: its
+    outputs and every parameter gradient against the plain formulas."""
+    cfg = load_config("cpu-smoke", [f"model.representation={representation}",
+                                    f"model.forecaster={forecaster}", "model.input=occupancy",
+                                    "loss.depth_weight=0", "model.voxel_channels=4",
+                                    "model.channels_per_head=4", "model.downsample_layers=2",
+                                    "grid.lower=[-4.8,-3.2,-2.0]", "grid.upper=[4.8,3.2,2.8]"])
+    batch = random_batch(cfg, seed=3)
+    torch.manual_seed(0)
+    model = build_model(cfg).train()
+    # the label fractions are made in fp32; the float64 runs need them in the voxel part's dtype
+    model.voxel_net.register_forward_pre_hook(
+        lambda m, args: tuple(a.to(next(m.parameters()).dtype) for a in args))
+
+    def outputs(m, _):
+        dtype = next(m.parameters()).dtype
+        out = m({k: v.to(dtype) if torch.is_tensor(v) and v.is_floating_point() else v
+                 for k, v in batch.items()})
+        return torch.cat([out[k].flatten() for k in sorted(out)])
+
+    grad = torch.randn(outputs(model, None).numel())
+    check_equivalent(model, outputs, lambda m, x: _on_reference(lambda _: outputs(m, x), None),
+                     None, grad)
 
 
 # --------------------------------------------------------------------------- issue 12 rewrites
