@@ -77,9 +77,11 @@ def run_demo(preset: str, overrides: list[str], minutes: float | None, spec: Run
     from .profiling import cached_profile
     from .metric_keys import SCORE_METRIC
     from .train.steps import load_model
-    from .train.driver import format_summary, run_training
+    from .train.driver import check_run, format_summary, run_training
     from .viz import curve_figure, save_figure
 
+    # a bad override, tracking URI or storage fails before anything runs
+    spec = check_run(load_config(preset, overrides), spec)
     log("== complexity of the paper configurations (meta device, no memory used)")
     rows = [("paper-nuscenes", []), ("paper-r18 (linear forecaster = paper E4A row)",
                                       ["model.forecaster=linear"]), ("ocfnet-nuscenes", [])]

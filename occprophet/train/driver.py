@@ -150,15 +150,22 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None,
     )
 
 
-def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
-    """Train ``cfg`` as ``spec`` says and return a summary (also printed by the CLI)."""
-    spec = spec.model_copy(update={"tracking_uri": resolve_tracking_uri(spec.tracking_uri),
-                                   "name": spec.name or default_run_name(cfg)})
+def check_run(cfg: Config, spec: RunSpec) -> RunSpec:
+    """``spec`` with its tracking URI and run name resolved, once the data, the tracking store
+    and the storage answer: fail now, not after an hour of training (nor in every worker)."""
     from .preflight import check_data
 
-    check_data(cfg)  # on the driver, not in every worker after Ray started
-    check_tracking(spec.tracking_uri)  # fail now, not after an hour of training
+    spec = spec.model_copy(update={"tracking_uri": resolve_tracking_uri(spec.tracking_uri),
+                                   "name": spec.name or default_run_name(cfg)})
+    check_data(cfg)
+    check_tracking(spec.tracking_uri)
     check_storage(spec.storage)  # a bucket's credentials and endpoint too, before Ray starts
+    return spec
+
+
+def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
+    """Train ``cfg`` as ``spec`` says and return a summary (also printed by the CLI)."""
+    spec = check_run(cfg, spec)
     from .failures import fit  # Ray and the model: imported once the checks passed
     init_ray(spec.address, mock_gpus=math.ceil(spec.workers * spec.gpus_per_worker) if spec.mock_gpu else 0)
     # the driver's Ray tags: the workers cannot see the job submission id
