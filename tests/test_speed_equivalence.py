@@ -323,7 +323,7 @@ def test_model_matches_reference_every_variant(representation, forecaster):
                                     "grid.lower=[-4.8,-3.2,-2.0]", "grid.upper=[4.8,3.2,2.8]"])
     batch = random_batch(cfg, seed=3)
     torch.manual_seed(0)
-    model = build_model(cfg).train()
+    model = build_model(cfg.model, cfg.grid, cfg.cameras).train()
     # the label fractions are made in fp32; the float64 runs need them in the voxel part's dtype
     model.voxel_net.register_forward_pre_hook(
         lambda m, args: tuple(a.to(next(m.parameters()).dtype) for a in args))
