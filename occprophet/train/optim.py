@@ -22,7 +22,7 @@ from ..config import LossConfig, TrainConfig
 def build_optimizer(model: torch.nn.Module, t: TrainConfig) -> torch.optim.AdamW:
     # fused: one kernel over all ~1000 parameter tensors (CPU and CUDA); torch's default on CPU
     # is a per-tensor loop.  Measured on the cpu-smoke model, 1 thread: loop 824 ms, foreach
-    # 457 ms, fused 132 ms per step (jobs/bench_step.py times the whole step)
+    # 457 ms, fused 132 ms per step (`occprophet profile --measure --part model` times the whole step)
     return torch.optim.AdamW(model.parameter_groups(t.lr, t.backbone_lr_mult, t.weight_decay),
                              lr=t.lr, weight_decay=t.weight_decay, fused=True)
 

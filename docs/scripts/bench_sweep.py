@@ -1,7 +1,7 @@
 """Time a small sweep end to end and split it into training and everything else.
 
-    python jobs/bench_sweep.py                       # components.yaml, 5 trials, cpu-smoke, 2 steps
-    python jobs/bench_sweep.py --steps 4 --cpus 2 --out /tmp/bench
+    python docs/scripts/bench_sweep.py                       # components.yaml, 5 trials, cpu-smoke, 2 steps
+    python docs/scripts/bench_sweep.py --steps 4 --cpus 2 --out /tmp/bench
 
 Runs the real ``run_sweep`` on an embedded Ray (``--cpus`` CPUs, one worker of 1 CPU per trial,
 GPU requests mocked) into a fresh sqlite MLflow store, then reads the child runs back and prints,
@@ -21,7 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]  # the checkout: docs/scripts/ -> ../..
 sys.path.insert(0, str(ROOT))
 
 
