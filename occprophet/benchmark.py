@@ -60,11 +60,16 @@ def _build(part: str, preset: str, overrides: list[str], device: Any, seed: int)
 
     from occprophet.config import load_config
     from occprophet.data.batch import random_batch
-    from occprophet.train.model_setup import build_training_model
 
     cfg = load_config(preset, overrides)
     torch.manual_seed(seed)
-    model, criterion = build_training_model(cfg)
+    try:
+        from occprophet.train.model_setup import build_training_model
+        model, criterion = build_training_model(cfg)
+    except ImportError:  # --compare-ref with a checkout from before the criterion was split off
+        from occprophet.model import build_model
+        model = build_model(cfg)
+        criterion = model.loss
     if part == "model":
         model.to(device)
         batch = random_batch(cfg, cfg.train.batch_size, device=device)
