@@ -77,11 +77,16 @@ def run_demo(preset: str, overrides: list[str], minutes: float | None, spec: Run
     from .profiling import cached_profile
     from .metric_keys import SCORE_METRIC
     from .train.steps import load_model
-    from .train.driver import check_run, format_summary, run_training
+    from .train.driver import check_run, format_summary, train_checked
     from .viz import curve_figure, save_figure
 
+    cfg = load_config(preset, overrides)
+    if minutes is not None:
+        plan = demo_schedule(cfg, minutes, spec.workers)
+        cfg = load_config(preset, overrides + [f"train.max_steps={plan['max_steps']}",
+                                                    f"train.val_every={plan['val_every']}"])
     # a bad override, tracking URI or storage fails before anything runs
-    spec = check_run(load_config(preset, overrides), spec)
+    spec = check_run(cfg, spec)
     log("== complexity of the paper configurations (meta device, no memory used)")
     rows = [("paper-nuscenes", []), ("paper-r18 (linear forecaster = paper E4A row)",
                                       ["model.forecaster=linear"]), ("ocfnet-nuscenes", [])]
@@ -91,17 +96,13 @@ def run_demo(preset: str, overrides: list[str], minutes: float | None, spec: Run
         p_params, p_macs = PAPER_COMPLEXITY[label]
         print(f"{label:48s} {r['params_m']:9.1f} {p_params:6.0f} {r['macs_g']:8.0f} {p_macs:6.0f}")
 
-    cfg = load_config(preset, overrides)
     if minutes is not None:
-        plan = demo_schedule(cfg, minutes, spec.workers)
-        cfg = load_config(preset, overrides + [f"train.max_steps={plan['max_steps']}",
-                                                    f"train.val_every={plan['val_every']}"])
         print(f"--minutes {minutes:g}: train.max_steps={plan['max_steps']} "
               f"train.val_every={plan['val_every']} ({plan['validations']} validation(s); the "
               f"schedule's {plan['nominal_steps']} steps, validating every "
               f"{plan['nominal_val_every']}, are sized for {DEMO_NOMINAL_MINUTES} min)")
     log(f"== training {cfg.preset} on the {cfg.data.dataset} world with {spec.workers} Ray worker(s)")
-    summary = run_training(cfg, spec)
+    summary = train_checked(cfg, spec)
     print(format_summary(summary))
     if summary.get("error"):
         return 1

@@ -226,7 +226,7 @@ def test_demo_minutes_with_max_steps_is_refused(capsys):
 
 
 def test_demo_after_training_writes_summary_and_curve(checkpoint, tmp_path, monkeypatch, capsys):
-    """cmd_demo past run_training (faked: a real MLflow run holding the best_checkpoint artifact
+    """cmd_demo past the training (train_checked faked: a real MLflow run holding the best_checkpoint artifact
     and a validation curve; no Ray, no profiling)."""
     from mlflow import MlflowClient
 
@@ -254,7 +254,7 @@ def test_demo_after_training_writes_summary_and_curve(checkpoint, tmp_path, monk
                 "metrics": {"best/score": 2.5}, "latest_checkpoint": None,
                 "best_checkpoint": None, "tracking_uri": uri, "mlflow_run_id": run_id, "error": None}
 
-    monkeypatch.setattr(service, "run_training", fake_training)
+    monkeypatch.setattr(service, "train_checked", fake_training)
     rc = main(["demo", "--preset", "cpu-smoke", "--set", "data.val_sequences=3",
                "--set", "train.val_limit=2", "--workers", "1", "--minutes", "5",
                "--storage", str(tmp_path / "elsewhere" / "ray")])

@@ -165,7 +165,11 @@ def check_run(cfg: Config, spec: RunSpec) -> RunSpec:
 
 def run_training(cfg: Config, spec: RunSpec) -> dict[str, Any]:
     """Train ``cfg`` as ``spec`` says and return a summary (also printed by the CLI)."""
-    spec = check_run(cfg, spec)
+    return train_checked(cfg, check_run(cfg, spec))
+
+
+def train_checked(cfg: Config, spec: RunSpec) -> dict[str, Any]:
+    """:func:`run_training` for a ``spec`` that :func:`check_run` returned (not checked again)."""
     from .failures import fit  # Ray and the model: imported once the checks passed
     init_ray(spec.address, mock_gpus=math.ceil(spec.workers * spec.gpus_per_worker) if spec.mock_gpu else 0)
     # the driver's Ray tags: the workers cannot see the job submission id
