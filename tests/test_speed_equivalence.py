@@ -204,7 +204,9 @@ def test_taf_output_memory_format_contract():
 @pytest.mark.parametrize("mode", ["train", "eval"])
 @pytest.mark.parametrize("norm", ["batch", "group"])
 @pytest.mark.parametrize("cin,t,grid,layers", [(5, 3, (16, 16, 4), 3), (8, 2, (7, 9, 3), 2),
-                                                (22, 3, (32, 32, 4), 3)])
+                                                (22, 3, (32, 32, 4), 3),
+                                                # identity in-projection, Z padded 10 -> 16
+                                                (8, 3, (16, 8, 10), 3)])
 def test_e4a_matches_reference(mode, norm, cin, t, grid, layers):
     torch.manual_seed(0)
     e4a = E4A(cin, 8, timesteps=t, downsample_layers=layers, window_size=4, channels_per_head=4)

@@ -154,9 +154,9 @@ class E4A(nn.Module):
     ``exact_rewrites`` (default on) skips work whose result is known without doing it: the
     input projection is not run over the all-zero padding beyond its receptive field (it is 0
     there: bias-free conv), and each decoder level upsamples and convolves TAF's two factors
-    (plane + line) instead of their broadcast volume (:func:`upsample_conv_factored`), and the
-    first down-sampling conv of a zero-padded input keeps the unpadded one for its backward
-    (:class:`_ConvOfZeroPadded`).  The function is the same, only float rounding differs.  Off,
+    (plane + line) instead of their broadcast volume (:func:`upsample_conv_factored`), and with
+    an identity input projection the padded input is never built: the first down-sampling conv
+    runs only as far as its outputs read real voxels (:func:`_conv_of_zero_padded`).  The function is the same, only float rounding differs.  Off,
     and always on the ``meta`` device (where ``profiling`` counts FLOPs), the literal
     formulation runs, so the counted MACs stay the architecture's (the figure the paper
     reports), not the smaller executed ones.
@@ -199,18 +199,22 @@ class E4A(nn.Module):
         rewrite = self.exact_rewrites and x.device.type != "meta"
         size = x.shape[-3:]
         pad = [padded_size(s, self.divisor) - s for s in size]
-        unpadded = x
-        x = self._padded_in_proj(x, pad, rewrite)                    # (BT, C, Xp, Yp, Zp)
+        # identity in-projection of a padded grid: the padded input is never built; the first
+        # conv reads the real voxels (+ the zeros it needs), the top skip is cropped anyway
+        lazy_pad = rewrite and isinstance(self.in_proj, nn.Identity) and any(pad)
+        x = x if lazy_pad else self._padded_in_proj(x, pad, rewrite)  # (BT, C, Xp, Yp, Zp)
 
         skips = []
         for level, down in enumerate(self.encoder):
             skips.append(x)
-            if level == 0 and rewrite and isinstance(self.in_proj, nn.Identity) and any(pad):
-                x = _down_keeping_unpadded(down, x, unpadded)  # same; keeps less
+            if level == 0 and lazy_pad:
+                first = _conv_of_zero_padded(down, x, pad)
+                x = down(F.pad(x, (0, pad[2], 0, pad[1], 0, pad[0]))) if first is None else first
             else:
                 x = down(x)                                          # (BT, 2C', X'/2, ...)
 
-        for fusion, up, skip in zip(self.fusions, self.decoder, reversed(skips)):
+        top = len(self.decoder) - 1
+        for level, (fusion, up, skip) in enumerate(zip(self.fusions, self.decoder, reversed(skips))):
             u = x.view(b, t, *x.shape[1:])                           # (B, T, E_i, X', Y', Z')
             if rewrite and not fusion.residual and _factorizable(up):
                 # TAF's output is plane[x, y] + line[z]: never broadcast it to the volume
@@ -220,11 +224,12 @@ class E4A(nn.Module):
                                            line.flatten(0, 1).transpose(1, 2))
                 for layer in norm_act:                               # (BT, E_i/2, 2X', 2Y', 2Z')
                     x = layer(x)
-                x = x + skip
             else:
-                x = _upsample_conv(up, fusion(u).flatten(0, 1)) + skip  # (BT, E_i/2, 2x ...)
+                x = _upsample_conv(up, fusion(u).flatten(0, 1))      # (BT, E_i/2, 2x ...)
+            if level == top:                # unpad before the last skip: no padded sum to crop
+                x, skip = (v[..., :size[0], :size[1], :size[2]] for v in (x, skip))
+            x = x + skip
 
-        x = x[..., :size[0], :size[1], :size[2]]                     # unpad
         return x.reshape(b, t, *x.shape[1:])                         # (B, T, C, X, Y, Z)
 
     def _padded_in_proj(self, x: torch.Tensor, pad: list[int], rewrite: bool) -> torch.Tensor:
@@ -253,39 +258,36 @@ class E4A(nn.Module):
         return x
 
 
-class _ConvOfZeroPadded(torch.autograd.Function):
-    """``conv(padded)`` where ``padded`` is ``unpadded`` zero-padded at the high end: the same
-    output and gradients, but the backward keeps ``unpadded`` and pads it again instead of
-    keeping ``padded`` (at the paper grid the Refiner's Z 10 -> 16 padding makes that 302 MB
-    instead of 189 MB, alive from the forward to the end of the backward)."""
-
-    @staticmethod
-    def forward(ctx, padded, unpadded, weight, conv: nn.Conv3d):
-        ctx.save_for_backward(unpadded, weight)
-        ctx.conv, ctx.pad_shape = conv, padded.shape
-        return F.conv3d(padded, weight, None, conv.stride, conv.padding, conv.dilation, conv.groups)
-
-    @staticmethod
-    def backward(ctx, grad):
-        unpadded, weight = ctx.saved_tensors
-        conv, shape = ctx.conv, ctx.pad_shape
-        padded = F.pad(unpadded, [p for s, n in zip(reversed(shape[2:]), reversed(unpadded.shape[2:]))
-                                  for p in (0, s - n)])
-        grad_input, grad_weight, _ = torch.ops.aten.convolution_backward(
-            grad, padded, weight, None, conv.stride, conv.padding, conv.dilation, False,
-            [0, 0, 0], conv.groups, [ctx.needs_input_grad[0], ctx.needs_input_grad[2], False])
-        return grad_input, None, grad_weight, None
+def _live_length(size: int, padded: int, conv: nn.Conv3d, axis: int) -> int:
+    """The input length (real voxels + the zeros after them) over which ``conv`` yields every
+    output of the ``padded``-long zero-padded axis whose receptive field reaches real input;
+    the outputs after those read only zeros (exactly 0 for a bias-free conv)."""
+    k, s, p = conv.kernel_size[axis], conv.stride[axis], conv.padding[axis]
+    outputs = (padded + 2 * p - k) // s + 1
+    live = min(outputs, (size - 1 + p) // s + 1)             # last output reading a real voxel
+    return min(padded, max(size, s * (live - 1) + k - 2 * p))
 
 
-def _down_keeping_unpadded(down: nn.Module, padded: torch.Tensor,
-                           unpadded: torch.Tensor) -> torch.Tensor:
-    """``down(padded)`` for the first encoder level (a bias-free ConvNormAct) when its input is
-    the zero-padded E4A input itself (identity in-projection); see :class:`_ConvOfZeroPadded`.
-    The gradient reaches ``unpadded`` through the padding op and the skip, as before."""
+def _conv_of_zero_padded(down: nn.Module, unpadded: torch.Tensor,
+                         pad: list[int]) -> torch.Tensor | None:
+    """``down(zero_pad_high_end(unpadded, pad))`` for a bias-free ConvNormAct, with the conv run
+    only as far as its outputs read real voxels: the rest are exact zeros, padded in before the
+    norm (which, in training, still sees the whole padded volume).  The conv's input, kept for
+    the backward, is the real volume plus the few zeros its live outputs read (at the paper grid:
+    the Refiner's first down-sampling conv on Z 11 instead of 16, and no 16-deep copy at all).
+    None if ``down`` is not such a block."""
     conv, *norm_act = down
-    if not isinstance(conv, nn.Conv3d) or conv.bias is not None or conv.padding_mode != "zeros":
-        return down(padded)
-    x = _ConvOfZeroPadded.apply(padded, unpadded.detach(), conv.weight, conv)
+    if (not isinstance(conv, nn.Conv3d) or conv.bias is not None or conv.padding_mode != "zeros"
+            or conv.dilation != (1, 1, 1)):
+        return None
+    size = unpadded.shape[-3:]
+    padded = [n + p for n, p in zip(size, pad)]
+    live = [_live_length(n, full, conv, axis) for axis, (n, full) in enumerate(zip(size, padded))]
+    x = F.pad(unpadded, [p for a in (2, 1, 0) for p in (0, live[a] - size[a])])
+    x = conv_in_fast_layout(conv, x)                                 # (BT, C', live outputs)
+    outputs = [(full + 2 * conv.padding[a] - conv.kernel_size[a]) // conv.stride[a] + 1
+               for a, full in enumerate(padded)]
+    x = F.pad(x, [p for a in (2, 1, 0) for p in (0, outputs[a] - x.shape[2 + a])])
     for layer in norm_act:
         x = layer(x)
     return x
