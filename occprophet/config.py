@@ -11,12 +11,13 @@ import difflib
 import math
 from typing import Any, Literal, get_args
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .config_files import (  # noqa: F401  (re-exported: the config's public surface)
     PRESET_DIR, ConfigError, deep_merge, flatten, list_presets, parse_override, preset_description,
     read_preset, set_dotted,
 )
+from .storage import resolve_storage
 
 Backbone = Literal["r18", "r34", "r34-dcn-gc", "r50"]
 Representation = Literal["e4a", "bev", "tpv"]
@@ -128,6 +129,11 @@ class ModelConfig(_Strict):
     # image side
     backbone: Backbone = "r34-dcn-gc"
     pretrained: str | None = None  # local path to a torchvision ResNet state dict
+    # two-stage training: a checkpoint directory as training writes them (state.pt or weights.pt
+    # + meta.json; a local path, made absolute, or a storage URI) whose voxel part initialises
+    # this one's: each ``voxel_net.*`` tensor of matching name and shape is copied in, the rest
+    # keep their fresh init (train/voxel_init.py).  An init, not the architecture
+    voxel_init: str | None = None
     fpn_channels: int = Field(128, ge=1)  # per FPN level; 4 levels are concatenated
     image_stride: Literal[8, 16] = 16
     depth_start: float = 2.0
@@ -169,6 +175,14 @@ class ModelConfig(_Strict):
     past_frames: int = Field(3, ge=1)
     future_frames: int = Field(4, ge=1)
     num_classes: int = Field(2, ge=2, le=3)
+
+    @field_validator("voxel_init")
+    @classmethod
+    def _absolute_voxel_init(cls, path: str | None) -> str | None:
+        # Ray Train workers run in their trial directory: a relative path would not reach them
+        if path is not None and not path.strip():
+            raise ValueError("model.voxel_init must name a checkpoint directory (or be null)")
+        return None if path is None else resolve_storage(path)
 
     @property
     def uses_cameras(self) -> bool:

@@ -153,11 +153,12 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None,
 def check_run(cfg: Config, spec: RunSpec) -> RunSpec:
     """``spec`` with its tracking URI and run name resolved, once the data, the tracking store
     and the storage answer: fail now, not after an hour of training (nor in every worker)."""
-    from .preflight import check_data
+    from .preflight import check_data, check_voxel_init
 
     spec = spec.model_copy(update={"tracking_uri": resolve_tracking_uri(spec.tracking_uri),
                                    "name": spec.name or default_run_name(cfg)})
     check_data(cfg)
+    check_voxel_init(cfg)
     check_tracking(spec.tracking_uri)
     check_storage(spec.storage)  # a bucket's credentials and endpoint too, before Ray starts
     return spec

@@ -23,3 +23,11 @@ def check_data(cfg: Config) -> None:
         dataset = build_dataset(cfg, split)
         if cfg.data.dataset != "synthetic" and len(dataset):
             dataset[0]
+
+
+def check_voxel_init(cfg: Config) -> None:
+    """``model.voxel_init`` names a checkpoint of this voxel part (a local one; the workers read
+    a URI)."""
+    from .voxel_init import check_voxel_init as check
+
+    check(cfg)

@@ -8,7 +8,6 @@ tests drive it directly.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import random
@@ -28,25 +27,14 @@ from ..data.sampler import ShardedEpochSampler
 from ..metric_keys import SCORE_METRIC, VAL, VAL_LOSS, VAL_LOSS_OCCUPANCY  # noqa: F401 - SCORE_METRIC: its old home
 from ..scoring import MODEL, score
 from ..storage import local_copy
+from .checkpoint import (  # noqa: F401 - CHECKPOINT_FORMAT, read_checkpoint: their old home
+    CHECKPOINT_FORMAT, META_FILE, STATE_FILE, WEIGHTS_FILE, architecture_fingerprint, digest,
+    read_checkpoint,
+)
 from .errors import CheckpointError
 from .model_setup import build_training_model
+from .voxel_init import init_voxel_net
 from .optim import build_optimizer, build_scheduler, class_weight_at
-
-CHECKPOINT_FORMAT = 1
-STATE_FILE, WEIGHTS_FILE, META_FILE = "state.pt", "weights.pt", "meta.json"
-#: config groups a checkpoint's weights depend on; the rest (lr, steps, data size...) may change
-_ARCHITECTURE_GROUPS = ("grid", "cameras", "model")
-
-
-def architecture_fingerprint(cfg: Config) -> dict[str, Any]:
-    flat = cfg.to_flat_dict()
-    return {k: v for k, v in flat.items() if k.split(".")[0] in _ARCHITECTURE_GROUPS
-            and k != "model.pretrained"}
-
-
-def _digest(values: dict[str, Any]) -> str:
-    return hashlib.sha1(json.dumps(values, sort_keys=True).encode()).hexdigest()[:12]
-
 
 @dataclass
 class LoopState:
@@ -96,6 +84,8 @@ class TrainRunner:
         # identical initial weights on every rank, different dropout/augmentation streams
         torch.manual_seed(t.seed)
         self.model, self.criterion = build_training_model(cfg)
+        #: what ``model.voxel_init`` loaded (two-stage training), None without it
+        self.voxel_init = init_voxel_net(self.model, cfg)
         if self.world_size > 1 and self.device.type == "cuda":
             # SyncBN as upstream; torch supports it on GPUs only, so CPU (gloo) DDP keeps
             # per-worker BatchNorm statistics
@@ -239,7 +229,7 @@ class TrainRunner:
         fingerprint = architecture_fingerprint(self.cfg)
         meta = {"format": CHECKPOINT_FORMAT, "step": self.state.step, "epoch": self.state.epoch,
                 "preset": self.cfg.preset, "world_size": self.world_size,
-                "architecture_digest": _digest(fingerprint), "architecture": fingerprint,
+                "architecture_digest": digest(fingerprint), "architecture": fingerprint,
                 "config": self.cfg.model_dump(mode="json"), **(extra_meta or {})}
         (directory / META_FILE).write_text(json.dumps(meta, indent=1))
 
@@ -260,51 +250,6 @@ class TrainRunner:
         # else: the worker count changed; weights and schedule continue, dropout streams restart
         self._epoch_iter = None
         return meta
-
-
-def read_checkpoint(directory: str | Path, cfg: Config | None = None,
-                    ) -> tuple[dict[str, Any], dict[str, Any]]:
-    """(meta, state) of a checkpoint directory, checked against ``cfg`` when given.
-
-    A full training checkpoint holds ``state.pt``; a weights-only one (the MLflow
-    ``best_checkpoint`` artifact) holds ``weights.pt``, returned as ``{"model": ...}``.
-    """
-    directory = Path(directory)
-    if not directory.is_dir():
-        raise CheckpointError(f"checkpoint {directory} does not exist (expected a directory with "
-                              f"{META_FILE} and {STATE_FILE} or {WEIGHTS_FILE})")
-    meta_path = directory / META_FILE
-    state_path = next((directory / f for f in (STATE_FILE, WEIGHTS_FILE)
-                       if (directory / f).is_file()), None)
-    if not meta_path.is_file() or state_path is None:
-        missing = META_FILE if not meta_path.is_file() else f"{STATE_FILE} / {WEIGHTS_FILE}"
-        raise CheckpointError(f"checkpoint {directory} is incomplete: {missing} is missing")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (OSError, ValueError) as err:
-        raise CheckpointError(f"checkpoint metadata {meta_path} is unreadable: {err}") from err
-    if meta.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"checkpoint {directory} has format {meta.get('format')!r}; "
-                              f"this version reads format {CHECKPOINT_FORMAT}")
-    if cfg is not None:
-        mine = architecture_fingerprint(cfg)
-        # an option added after the checkpoint was made is absent from its meta: the code that
-        # made it behaved as the option's default does
-        theirs = {**architecture_fingerprint(Config()), **meta.get("architecture", {})}
-        diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
-        if diff:
-            shown = ", ".join(f"{k}: checkpoint {theirs.get(k)!r} vs config {mine.get(k)!r}"
-                              for k in diff[:6])
-            raise CheckpointError(f"checkpoint {directory} was made with a different architecture "
-                                  f"({shown}{', ...' if len(diff) > 6 else ''})")
-    try:
-        state = torch.load(state_path, map_location="cpu", weights_only=False)
-    except Exception as err:  # torch raises many types for truncated/corrupt files
-        raise CheckpointError(f"checkpoint state {state_path} is unreadable "
-                              f"({type(err).__name__}: {err})") from err
-    if state_path.name == WEIGHTS_FILE:
-        state = {"model": state}
-    return meta, state
 
 
 def load_model(directory: str | Path, device: str | torch.device = "cpu"):

@@ -119,6 +119,8 @@ class WorkerLoop:
         else:
             self._say(f"training {self.cfg.preset}: {total} steps, {r.steps_per_epoch} steps/epoch, "
                       f"{self.world_size} worker(s) on {self.device}")
+            for line in r.voxel_init.lines() if r.voxel_init else ():
+                self._say(line)
         watch, started = Stopwatch(), time.perf_counter()
         first_step = r.state.step
         while r.state.step < total:
