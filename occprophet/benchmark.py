@@ -22,7 +22,8 @@ repetition, so both see the same machine load; min and median are printed per va
 
 ``--compare-ref GITREF`` runs the second variant on the code at GITREF: ``git worktree add
 --detach`` into a temp dir (removed afterwards) and the subprocess's ``PYTHONPATH`` set to it.
-``--compare-set k=v`` runs the same code with extra config overrides.
+``--compare-set k=v`` runs the same code with extra config overrides, ``--compare-env NAME=VALUE``
+with extra environment variables (the torch allocator's, threads...).
 """
 
 from __future__ import annotations
@@ -186,6 +187,7 @@ class Variant:
     name: str
     pythonpath: Path
     overrides: list[str]
+    env: dict[str, str] = field(default_factory=dict)  # environment variables set for it
     results: dict[str, list[dict]] = field(default_factory=lambda: {p: [] for p in PHASES})
 
     def run(self, part: str, phase: str, preset: str, device: str, warmup: int, threads: int,
@@ -202,6 +204,7 @@ class Variant:
         from occprophet import STARTED_WITH
         env = {k: v for k, v in os.environ.items() if k not in STARTED_WITH}
         env.update({k: v for k, v in STARTED_WITH.items() if v is not None})
+        env.update(self.env)
         env = {**env, "PYTHONPATH": os.pathsep.join(
             [str(self.pythonpath)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep)
                                       if p and Path(p).resolve() != ROOT])}
@@ -261,7 +264,8 @@ def format_table(variants: list[Variant], phases: list[str]) -> str:
 def run_benchmark(preset: str, part: str, overrides: list[str], device: str = "cpu",
                   repeat: int = 3, warmup: int = 1, threads: int = 0, seed: int = 0,
                   phases: list[str] | None = None, compare_ref: str | None = None,
-                  compare_set: list[str] | None = None, profile_rows: int = 0,
+                  compare_set: list[str] | None = None,
+                  compare_env: dict[str, str] | None = None, profile_rows: int = 0,
                   log=print) -> list[Variant]:
     """Measure ``part`` of ``preset`` ``repeat`` times per phase and variant, interleaved."""
     phases = list(phases or PHASES)
@@ -275,6 +279,9 @@ def run_benchmark(preset: str, part: str, overrides: list[str], device: str = "c
         elif compare_set:
             variants.append(Variant(f"+ {' '.join(compare_set)}", ROOT,
                                     list(overrides) + list(compare_set)))
+        elif compare_env:
+            variants.append(Variant(" ".join(f"{k}={v}" for k, v in compare_env.items()), ROOT,
+                                    list(overrides), env=dict(compare_env)))
         if profile_rows:
             for v in variants:
                 for phase in phases:

@@ -59,8 +59,11 @@ def _cmd_benchmark(args: argparse.Namespace, cfg) -> int:
     """``profile --measure --part ...``: subprocess-per-measurement timings, two variants."""
     from .benchmark import format_table, run_benchmark
 
-    if args.compare_ref and args.compare_set:
-        raise SystemExit("--compare-ref and --compare-set are exclusive")
+    if sum(map(bool, (args.compare_ref, args.compare_set, args.compare_env))) > 1:
+        raise SystemExit("--compare-ref, --compare-set and --compare-env are exclusive")
+    bad = [item for item in args.compare_env if "=" not in item or not item.split("=")[0]]
+    if bad:
+        raise SystemExit(f"--compare-env takes NAME=VALUE, got {bad[0]!r}")
     for override in args.compare_set:          # fail here, not in the tenth subprocess
         load_config(args.preset, args.overrides + [override])
     device = args.device or "cpu"
@@ -72,7 +75,9 @@ def _cmd_benchmark(args: argparse.Namespace, cfg) -> int:
     variants = run_benchmark(args.preset, args.part, args.overrides, device=device,
                              repeat=args.repeat, warmup=args.warmup, threads=threads,
                              phases=phases, compare_ref=args.compare_ref,
-                             compare_set=args.compare_set, profile_rows=args.profile_ops,
+                             compare_set=args.compare_set,
+                             compare_env=dict(item.split("=", 1) for item in args.compare_env),
+                             profile_rows=args.profile_ops,
                              log=log)
     if not args.profile_ops:
         print(f"{cfg.preset} {args.part} on {device}, {threads} threads, "
@@ -293,6 +298,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "interleaved")
     p.add_argument("--compare-set", metavar="KEY=VALUE", action="append", default=[],
                    help="with --part: also measure with these extra overrides, interleaved")
+    p.add_argument("--compare-env", metavar="NAME=VALUE", action="append", default=[],
+                   help="with --part: also measure this code with these environment variables "
+                        "(e.g. THP_MEM_ALLOC_ENABLE=0), interleaved")
     p.add_argument("--profile-ops", type=int, default=0, metavar="ROWS",
                    help="with --part: instead of timing, print torch.profiler's top ROWS ops")
     p.set_defaults(fn=cmd_profile)
