@@ -43,6 +43,8 @@ from pathlib import Path
 from typing import Any
 
 PARTS = ("voxel-branch", "model")
+#: each measurement reports the environment variables of these families (allocator, threads)
+_REPORTED_ENV = ("THP_", "OMP_", "MKL_", "MALLOC_", "LD_PRELOAD")
 PHASES = ("forward", "train")
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -147,6 +149,7 @@ def measure_once(part: str, phase: str, preset: str, overrides: list[str], devic
         sync()
     seconds = time.perf_counter() - start
     out = {"seconds": seconds, "rss_built_mb": rss_built, "threads": torch.get_num_threads(),
+           "env": {k: v for k, v in os.environ.items() if k.startswith(_REPORTED_ENV)},
            "device": torch.cuda.get_device_name(dev) if dev.type == "cuda" else "cpu"}
     if dev.type == "cuda":
         out["peak_mb"] = torch.cuda.max_memory_allocated(dev) / 2**20
