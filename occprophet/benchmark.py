@@ -163,8 +163,6 @@ def measure_once(part: str, phase: str, preset: str, overrides: list[str], devic
 
 
 def _worker(argv: list[str]) -> None:
-    import occprophet  # noqa: F401 - the measured tree's torch environment, before torch (__init__)
-
     p = argparse.ArgumentParser()
     p.add_argument("--part", required=True, choices=PARTS)
     p.add_argument("--phase", required=True, choices=PHASES)
@@ -202,13 +200,7 @@ class Variant:
                "--profile", str(profile_rows)]
         for o in self.overrides:
             cmd += ["--set", o]
-        # each tree runs with the torch environment it sets itself (occprophet/__init__.py), not
-        # with the one this tree put into this process: the user's variables as they started it
-        from occprophet import STARTED_WITH
-        env = {k: v for k, v in os.environ.items() if k not in STARTED_WITH}
-        env.update({k: v for k, v in STARTED_WITH.items() if v is not None})
-        env.update(self.env)
-        env = {**env, "PYTHONPATH": os.pathsep.join(
+        env = {**os.environ, **self.env, "PYTHONPATH": os.pathsep.join(
             [str(self.pythonpath)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep)
                                       if p and Path(p).resolve() != ROOT])}
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout,

@@ -17,7 +17,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .. import TORCH_ENV_DEFAULTS
 from ..config import Config
 from ..metric_keys import BEST, BEST_SCORE, GMO_KEYS, SCORE_METRIC, VAL
 from ..storage import check_storage, join, resolve_storage
@@ -31,9 +30,7 @@ RAY_ENV_DEFAULTS = {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_USAGE_ST
                     # Ray Train gives a worker group 60 s to start (new processes importing torch
                     # and Ray Train), then kills it and starts over: on a busy 2-core node one
                     # attempt can take longer than that, and every retry would die the same way
-                    "RAY_TRAIN_WORKER_GROUP_START_TIMEOUT_S": "600",
-                    # a worker imports torch before our package: give it torch's defaults at start
-                    **TORCH_ENV_DEFAULTS}
+                    "RAY_TRAIN_WORKER_GROUP_START_TIMEOUT_S": "600"}
 
 #: and for a single-node Ray this process starts: no node of it is ever drained, so Ray Train's
 #: preemption watcher (one more actor per run, polling for node drains) has nothing to watch.
