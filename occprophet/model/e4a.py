@@ -156,7 +156,8 @@ class E4A(nn.Module):
     there: bias-free conv), and each decoder level upsamples and convolves TAF's two factors
     (plane + line) instead of their broadcast volume (:func:`upsample_conv_factored`), and with
     an identity input projection the padded input is never built: the first down-sampling conv
-    runs only as far as its outputs read real voxels (:func:`_conv_of_zero_padded`).  The function is the same, only float rounding differs.  Off,
+    runs only as far as its outputs read real voxels (:func:`_conv_of_zero_padded`).  The
+    function is the same, only float rounding differs.  Off,
     and always on the ``meta`` device (where ``profiling`` counts FLOPs), the literal
     formulation runs, so the counted MACs stay the architecture's (the figure the paper
     reports), not the smaller executed ones.
@@ -258,13 +259,17 @@ class E4A(nn.Module):
         return x
 
 
+def _conv_outputs(length: int, conv: nn.Conv3d, axis: int) -> int:
+    """How many outputs ``conv`` makes along ``axis`` from an input ``length`` long."""
+    return (length + 2 * conv.padding[axis] - conv.kernel_size[axis]) // conv.stride[axis] + 1
+
+
 def _live_length(size: int, padded: int, conv: nn.Conv3d, axis: int) -> int:
     """The input length (real voxels + the zeros after them) over which ``conv`` yields every
     output of the ``padded``-long zero-padded axis whose receptive field reaches real input;
     the outputs after those read only zeros (exactly 0 for a bias-free conv)."""
     k, s, p = conv.kernel_size[axis], conv.stride[axis], conv.padding[axis]
-    outputs = (padded + 2 * p - k) // s + 1
-    live = min(outputs, (size - 1 + p) // s + 1)             # last output reading a real voxel
+    live = min(_conv_outputs(padded, conv, axis), (size - 1 + p) // s + 1)  # last reading real
     return min(padded, max(size, s * (live - 1) + k - 2 * p))
 
 
@@ -285,8 +290,7 @@ def _conv_of_zero_padded(down: nn.Module, unpadded: torch.Tensor,
     live = [_live_length(n, full, conv, axis) for axis, (n, full) in enumerate(zip(size, padded))]
     x = F.pad(unpadded, [p for a in (2, 1, 0) for p in (0, live[a] - size[a])])
     x = conv_in_fast_layout(conv, x)                                 # (BT, C', live outputs)
-    outputs = [(full + 2 * conv.padding[a] - conv.kernel_size[a]) // conv.stride[a] + 1
-               for a, full in enumerate(padded)]
+    outputs = [_conv_outputs(full, conv, a) for a, full in enumerate(padded)]
     x = F.pad(x, [p for a in (2, 1, 0) for p in (0, outputs[a] - x.shape[2 + a])])
     for layer in norm_act:
         x = layer(x)

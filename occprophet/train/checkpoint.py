@@ -46,13 +46,10 @@ def read_checkpoint(directory: str | Path, cfg: Config | None = None,
     directory = Path(directory)
     meta, state_path = read_checkpoint_meta(directory)
     if cfg is not None:
-        mine, theirs = architecture_fingerprint(cfg), checkpoint_architecture(meta)
-        diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+        diff = architecture_diff(meta, cfg)
         if diff:
-            shown = ", ".join(f"{k}: checkpoint {theirs.get(k)!r} vs config {mine.get(k)!r}"
-                              for k in diff[:6])
             raise CheckpointError(f"checkpoint {directory} was made with a different architecture "
-                                  f"({shown}{', ...' if len(diff) > 6 else ''})")
+                                  f"({', '.join(diff[:6])}{', ...' if len(diff) > 6 else ''})")
     try:
         state = torch.load(state_path, map_location="cpu", weights_only=False)
     except Exception as err:  # torch raises many types for truncated/corrupt files
@@ -67,6 +64,16 @@ def checkpoint_architecture(meta: dict[str, Any]) -> dict[str, Any]:
     """The architecture fingerprint a checkpoint's meta records.  An option added after the
     checkpoint was made is absent from it: the code that made it behaved as its default does."""
     return {**architecture_fingerprint(Config()), **meta.get("architecture", {})}
+
+
+def architecture_diff(meta: dict[str, Any], cfg: Config,
+                      keys: tuple[str, ...] | None = None) -> list[str]:
+    """``"KEY: checkpoint A vs config B"`` for each architecture key (``keys``, in that order;
+    default: every key, sorted) on which the checkpoint's meta and ``cfg`` differ."""
+    mine, theirs = architecture_fingerprint(cfg), checkpoint_architecture(meta)
+    keys = sorted(set(mine) | set(theirs)) if keys is None else keys
+    return [f"{k}: checkpoint {theirs.get(k)!r} vs config {mine.get(k)!r}"
+            for k in keys if mine.get(k) != theirs.get(k)]
 
 
 def read_checkpoint_meta(directory: str | Path) -> tuple[dict[str, Any], Path]:

@@ -24,9 +24,7 @@ from torch import nn
 from ..config import Config, GridConfig
 from ..storage import is_uri, local_copy
 from .errors import CheckpointError
-from .checkpoint import (
-    architecture_fingerprint, checkpoint_architecture, read_checkpoint, read_checkpoint_meta,
-)
+from .checkpoint import architecture_diff, read_checkpoint, read_checkpoint_meta
 
 VOXEL_PREFIX = "voxel_net."
 #: what the voxel part is (``model.*``): it must be the same network in both stages
@@ -74,10 +72,8 @@ def _shape(shape: Shape | None) -> str:
 def voxel_mismatch(meta: dict[str, Any], cfg: Config) -> list[str]:
     """``"model.KEY: checkpoint A vs config B"`` for each voxel-part key on which the checkpoint's
     meta and ``cfg`` differ."""
-    theirs, mine = checkpoint_architecture(meta), architecture_fingerprint(cfg)
     keys = _VOXEL_KEYS + _VOXEL_KEYS_OF.get(cfg.model.architecture, ())
-    return [f"model.{k}: checkpoint {theirs.get('model.' + k)!r} vs config {mine.get('model.' + k)!r}"
-            for k in keys if theirs.get("model." + k) != mine.get("model." + k)]
+    return architecture_diff(meta, cfg, tuple(f"model.{k}" for k in keys))
 
 
 def _grid_note(meta: dict[str, Any], cfg: Config) -> str | None:
