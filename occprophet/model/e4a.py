@@ -215,7 +215,8 @@ class E4A(nn.Module):
                 x = down(x)                                          # (BT, 2C', X'/2, ...)
 
         top = len(self.decoder) - 1
-        for level, (fusion, up, skip) in enumerate(zip(self.fusions, self.decoder, reversed(skips))):
+        levels = zip(self.fusions, self.decoder, reversed(skips))
+        for level, (fusion, up, skip) in enumerate(levels):
             u = x.view(b, t, *x.shape[1:])                           # (B, T, E_i, X', Y', Z')
             if rewrite and not fusion.residual and _factorizable(up):
                 # TAF's output is plane[x, y] + line[z]: never broadcast it to the volume

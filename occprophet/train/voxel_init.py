@@ -122,7 +122,8 @@ def init_voxel_net(model: nn.Module, cfg: Config) -> VoxelInit | None:
         try:
             meta, state = read_checkpoint(local)
         except CheckpointError as err:
-            raise CheckpointError(f"model.voxel_init: {str(err).replace(str(local), source)}") from None
+            message = str(err).replace(str(local), source)
+            raise CheckpointError(f"model.voxel_init: {message}") from None
     _check(meta, cfg, source)
     theirs = {k: v for k, v in state["model"].items() if k.startswith(VOXEL_PREFIX)}
     mine = {k: v for k, v in model.state_dict().items() if k.startswith(VOXEL_PREFIX)}
