@@ -62,35 +62,11 @@ def conv_in_fast_layout(conv: nn.Module, x: torch.Tensor) -> torch.Tensor:
     measured.  The result is made contiguous again because the channels-last BatchNorm /
     GroupNorm kernels accumulate their statistics in plain fp32 sums (relative error ~1e-4 at
     786k voxels against ~1e-7 contiguous), and the two copies cost little next to the conv.
-    The input's gradient is handed back in the input's layout (:class:`_ChannelsLast`), so the
-    ReLU and norm backward before this conv see one layout.
     """
     if (x.device.type != "cpu" or not isinstance(conv, nn.Conv3d) or conv.stride != (1, 1, 1)
             or conv.kernel_size == (1, 1, 1)):
         return conv(x)
-    if not x.is_contiguous(memory_format=torch.channels_last_3d):
-        x = _ChannelsLast.apply(x)
-    return conv(x).contiguous()
-
-
-class _ChannelsLast(torch.autograd.Function):
-    """``x.contiguous(memory_format=channels_last_3d)`` whose backward returns an NCDHW
-    contiguous gradient for an NCDHW input (autograd's own passes the channels-last one on).
-
-    Why: the ReLU / norm backward that receives the gradient saved an NCDHW tensor; with the
-    two in different layouts their kernels take the slow strided path (measured, 3 stacked
-    16-channel 3x3x3 blocks on 3 x 64x64x11, one thread: ``threshold_backward`` 75 -> 17 ms,
-    ``copy_`` 141 -> 78 ms, norm backward 35 -> 20 ms).
-    """
-
-    @staticmethod
-    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
-        ctx.was_contiguous = x.is_contiguous()
-        return x.contiguous(memory_format=torch.channels_last_3d)
-
-    @staticmethod
-    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
-        return grad.contiguous() if ctx.was_contiguous else grad
+    return conv(x.contiguous(memory_format=torch.channels_last_3d)).contiguous()
 
 
 def group_norm_groups(channels: int, max_groups: int = 32, min_group_size: int = 4) -> int:
