@@ -206,7 +206,9 @@ def test_taf_output_memory_format_contract():
 @pytest.mark.parametrize("cin,t,grid,layers", [(5, 3, (16, 16, 4), 3), (8, 2, (7, 9, 3), 2),
                                                 (22, 3, (32, 32, 4), 3),
                                                 # identity in-projection, Z padded 10 -> 16
-                                                (8, 3, (16, 8, 10), 3)])
+                                                (8, 3, (16, 8, 10), 3),
+                                                # identity in-projection, every axis padded
+                                                (8, 2, (7, 9, 5), 2)])
 def test_e4a_matches_reference(mode, norm, cin, t, grid, layers):
     torch.manual_seed(0)
     e4a = E4A(cin, 8, timesteps=t, downsample_layers=layers, window_size=4, channels_per_head=4)
@@ -386,6 +388,37 @@ def test_factored_upsample_conv_is_the_dense_one(plane_shape, z):
     got = torch.autograd.grad(fast, (plane, line, conv.weight), g)
     for a, b in zip(got, want):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_copy_free_autograd_helpers_have_the_plain_gradients():
+    """pad_high_end / crop_add / drop_leading / view_means: the values and the gradients of the
+    plain ops (float64 gradcheck), whatever layout they are written in."""
+    from occprophet.model.layers import crop_add, drop_leading, pad_high_end
+    from occprophet.model.taf import view_means
+
+    torch.manual_seed(0)
+    x = torch.randn(2, 3, 3, 4, 5, dtype=torch.float64, requires_grad=True)
+    for layout in (torch.contiguous_format, CL):
+        padded = pad_high_end(x, [1, 0, 2], layout)
+        assert padded.is_contiguous(memory_format=layout)
+        assert torch.equal(padded, F.pad(x, (0, 2, 0, 0, 0, 1)))
+        assert torch.autograd.gradcheck(lambda v: pad_high_end(v, [1, 0, 2], layout), (x,))
+    big = torch.randn(2, 3, 4, 6, 8, dtype=torch.float64, requires_grad=True)
+    size = tuple(x.shape[-3:])
+    assert torch.equal(crop_add(big, x, size), big[..., :3, :4, :5] + x)
+    assert torch.autograd.gradcheck(lambda a, b: crop_add(a, b, size), (big, x))
+    assert torch.autograd.gradcheck(lambda a, b: crop_add(a, b, size), (big, big.detach().clone()
+                                                                         .requires_grad_()))
+    assert torch.equal(drop_leading(big, 2, dim=1), big[:, 2:])
+    assert torch.autograd.gradcheck(lambda v: drop_leading(v, 2, dim=1), (big,))
+    assert torch.autograd.gradcheck(view_means, (x,))
+    # the BEV gradient reaches it channels-last (Swin's permute); the volume's gradient must
+    # still come out NCDHW (a channels-last-strided one broke a later backward at Z = 1)
+    flat = torch.randn(3, 8, 2, 2, 1, requires_grad=True)
+    scene, plane, line = view_means(flat)
+    grad_plane = torch.randn(3, 2, 2, 8).permute(0, 3, 1, 2)
+    (grad,) = torch.autograd.grad((plane,), (flat,), (grad_plane,))
+    assert grad.stride() == flat.stride()
 
 
 def test_rewrites_are_off_on_meta_so_counted_macs_stay_nominal():

@@ -16,7 +16,7 @@ from torch import nn
 
 from .e4a import make_e4a_factory
 from .forecaster import Forecaster
-from .layers import ConvNormAct, fold_time, run_checkpointed
+from .layers import ConvNormAct, drop_leading, fold_time, run_checkpointed
 
 #: representation_factory(in_channels, timesteps) -> module (B, T, Cin, ...) -> (B, T, C, ...)
 RepresentationFactory = Callable[[int, int], nn.Module]
@@ -60,7 +60,8 @@ class ForecastBranch(nn.Module):
         if self.refiner is None:
             return future
         slots = torch.cat([obs, future], dim=1)                          # (B, T+T', C, ...)
-        return self._stage("refiner", self.refiner, slots)[:, self.in_frames:]  # (B, T', C, ...)
+        refined = self._stage("refiner", self.refiner, slots)            # (B, T+T', C, ...)
+        return drop_leading(refined, self.in_frames)                     # (B, T', C, ...)
 
     def _stage(self, name: str, module: nn.Module, x: torch.Tensor) -> torch.Tensor:
         return run_checkpointed(module, x, enabled=name in self.checkpoint_stages)

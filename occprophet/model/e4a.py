@@ -15,7 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import ConvNormAct, conv_in_fast_layout, fold_time
+from .layers import (ConvNormAct, conv_in_fast_layout, crop_add, fast_conv_format, fold_time,
+                     pad_high_end)
 from .taf import TriplingAttentionFusion
 
 
@@ -229,8 +230,9 @@ class E4A(nn.Module):
             else:
                 x = _upsample_conv(up, fusion(u).flatten(0, 1))      # (BT, E_i/2, 2x ...)
             if level == top:                # unpad before the last skip: no padded sum to crop
-                x, skip = (v[..., :size[0], :size[1], :size[2]] for v in (x, skip))
-            x = x + skip
+                x = crop_add(x, skip, size)                          # (BT, C, X, Y, Z)
+            else:
+                x = x + skip
 
         return x.reshape(b, t, *x.shape[1:])                         # (B, T, C, X, Y, Z)
 
@@ -252,9 +254,10 @@ class E4A(nn.Module):
             return block(F.pad(x, (0, pad[2], 0, pad[1], 0, pad[0])))
         reach = conv.padding[0]
         inner = [min(p, reach) for p in pad]                         # zeros the conv must see
-        x = conv_in_fast_layout(conv, F.pad(x, (0, inner[2], 0, inner[1], 0, inner[0])))
+        # padded straight into the conv's fast layout, and its output padded straight back
+        x = conv(pad_high_end(x, inner, fast_conv_format(conv, x)))
         rest = [p - i for p, i in zip(pad, inner)]
-        x = F.pad(x, (0, rest[2], 0, rest[1], 0, rest[0]))           # exact zeros beyond reach
+        x = pad_high_end(x, rest)                                    # exact zeros beyond reach
         for layer in list(block)[1:]:                                # norm, act
             x = layer(x)
         return x
@@ -289,10 +292,13 @@ def _conv_of_zero_padded(down: nn.Module, unpadded: torch.Tensor,
     size = unpadded.shape[-3:]
     padded = [n + p for n, p in zip(size, pad)]
     live = [_live_length(n, full, conv, axis) for axis, (n, full) in enumerate(zip(size, padded))]
-    x = F.pad(unpadded, [p for a in (2, 1, 0) for p in (0, live[a] - size[a])])
-    x = conv_in_fast_layout(conv, x)                                 # (BT, C', live outputs)
+    # the pad is a copy anyway, so it writes channels-last on CPU, where this conv's backward
+    # is then ~2x faster and skips a reorder copy of its input-sized gradient (NCDHW does both)
+    layout = torch.channels_last_3d if unpadded.device.type == "cpu" else torch.contiguous_format
+    x = pad_high_end(unpadded, [n - s for n, s in zip(live, size)], layout)
+    x = conv(x)                                                      # (BT, C', live outputs)
     outputs = [_conv_outputs(full, conv, a) for a, full in enumerate(padded)]
-    x = F.pad(x, [p for a in (2, 1, 0) for p in (0, outputs[a] - x.shape[2 + a])])
+    x = pad_high_end(x, [n - s for n, s in zip(outputs, x.shape[2:])])  # NCDHW for the norm
     for layer in norm_act:
         x = layer(x)
     return x

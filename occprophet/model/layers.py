@@ -63,10 +63,101 @@ def conv_in_fast_layout(conv: nn.Module, x: torch.Tensor) -> torch.Tensor:
     GroupNorm kernels accumulate their statistics in plain fp32 sums (relative error ~1e-4 at
     786k voxels against ~1e-7 contiguous), and the two copies cost little next to the conv.
     """
-    if (x.device.type != "cpu" or not isinstance(conv, nn.Conv3d) or conv.stride != (1, 1, 1)
-            or conv.kernel_size == (1, 1, 1)):
+    memory_format = fast_conv_format(conv, x)
+    if memory_format == torch.contiguous_format:
         return conv(x)
-    return conv(x.contiguous(memory_format=torch.channels_last_3d)).contiguous()
+    return conv(x.contiguous(memory_format=memory_format)).contiguous()
+
+
+def fast_conv_format(conv: nn.Module, x: torch.Tensor) -> torch.memory_format:
+    """The layout :func:`conv_in_fast_layout` runs ``conv`` on ``x`` in (for a producer that
+    can write it directly): channels-last-3d for a stride-1 3-D conv (kernel > 1) on CPU."""
+    if (x.device.type == "cpu" and isinstance(conv, nn.Conv3d) and conv.stride == (1, 1, 1)
+            and conv.kernel_size != (1, 1, 1)):
+        return torch.channels_last_3d
+    return torch.contiguous_format
+
+
+def pad_high_end(x: torch.Tensor, pad: list[int],
+                 memory_format: torch.memory_format = torch.contiguous_format) -> torch.Tensor:
+    """``F.pad(x, zeros after the last X, Y, Z voxel)`` for (N, C, X, Y, Z), written once in
+    ``memory_format``: (N, C, X, Y, Z) -> (N, C, X + pad[0], Y + pad[1], Z + pad[2]).
+
+    Why: padding and changing the layout are then one pass instead of two (``F.pad`` and then
+    ``contiguous(memory_format=...)``), and the backward is a view of the incoming gradient,
+    not a copy: whoever needs another layout converts it once.
+    """
+    shape = (*x.shape[:-3], *(n + p for n, p in zip(x.shape[-3:], pad)))
+    return _PadHighEnd.apply(x, shape, memory_format)
+
+
+def crop_add(a: torch.Tensor, b: torch.Tensor, size: tuple[int, int, int]) -> torch.Tensor:
+    """``a[..., :X, :Y, :Z] + b[..., :X, :Y, :Z]`` (X, Y, Z = ``size``), NCDHW.
+
+    Why: the backward of a plain crop zero-fills the whole uncropped gradient and then copies
+    into it; here each cropped input's gradient is written once (zeros only in the cropped-off
+    tail), and one such tensor serves both inputs when they have the same shape.
+    """
+    return _CropAdd.apply(a, b, tuple(size))
+
+
+def drop_leading(x: torch.Tensor, count: int, dim: int = 1) -> torch.Tensor:
+    """``x.narrow(dim, count, x.shape[dim] - count)`` (a view) whose backward writes zeros only
+    into the dropped slots, instead of zero-filling the whole gradient and copying into it."""
+    return _DropLeading.apply(x, count, dim)
+
+
+def _zero_padded(x: torch.Tensor, shape: tuple[int, ...],
+                 memory_format: torch.memory_format = torch.contiguous_format) -> torch.Tensor:
+    """``x`` (N, C, X, Y, Z) at the low-index corner of a new ``shape`` tensor, zeros after."""
+    x_size = x.shape[-3:]
+    out = torch.empty(shape, dtype=x.dtype, device=x.device, memory_format=memory_format)
+    out[..., :x_size[0], :x_size[1], :x_size[2]].copy_(x)
+    out[..., x_size[0]:, :, :].zero_()     # the three trailing slabs (corners twice, cheaply)
+    out[..., :, x_size[1]:, :].zero_()
+    out[..., :, :, x_size[2]:].zero_()
+    return out
+
+
+class _PadHighEnd(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, shape, memory_format):
+        ctx.size = x.shape[-3:]
+        return _zero_padded(x, shape, memory_format)
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, y, z = ctx.size
+        return grad[..., :x, :y, :z], None, None
+
+
+class _CropAdd(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, a, b, size):
+        ctx.shapes = a.shape, b.shape
+        x, y, z = size
+        return a[..., :x, :y, :z] + b[..., :x, :y, :z]
+
+    @staticmethod
+    def backward(ctx, grad):
+        shape_a, shape_b = ctx.shapes
+        grad_a = grad if shape_a == grad.shape else _zero_padded(grad, shape_a)
+        grad_b = grad if shape_b == grad.shape else _zero_padded(grad, shape_b)
+        return grad_a, grad_b, None
+
+
+class _DropLeading(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, count, dim):
+        ctx.count, ctx.dim, ctx.shape = count, dim, x.shape
+        return x.narrow(dim, count, x.shape[dim] - count)
+
+    @staticmethod
+    def backward(ctx, grad):
+        out = grad.new_empty(ctx.shape)
+        out.narrow(ctx.dim, 0, ctx.count).zero_()
+        out.narrow(ctx.dim, ctx.count, grad.shape[ctx.dim]).copy_(grad)
+        return out, None, None
 
 
 def group_norm_groups(channels: int, max_groups: int = 32, min_group_size: int = 4) -> int:

@@ -16,6 +16,35 @@ from .attention import SwinBlock, TemporalAttention
 from .layers import ConvNormAct
 
 
+def view_means(frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(N, E, X, Y, Z) -> its means over X, Y, Z (N, E), over Z (N, E, X, Y), over X, Y (N, E, Z).
+
+    Why not three ``mean`` calls: autograd would write one full-volume gradient per mean and
+    then add them up; here the backward writes the volume once (one broadcast sum).
+    """
+    return _ViewMeans.apply(frames)
+
+
+class _ViewMeans(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, frames):
+        ctx.shape = frames.shape
+        return frames.mean(dim=(2, 3, 4)), frames.mean(dim=4), frames.mean(dim=(2, 3))
+
+    @staticmethod
+    def backward(ctx, grad_scene, grad_plane, grad_line):
+        n, e, x, y, z = ctx.shape
+        like = next(g for g in (grad_scene, grad_plane, grad_line) if g is not None)
+        plane = like.new_zeros(n, e, x, y) if grad_plane is None else grad_plane / z
+        if grad_scene is not None:
+            plane = plane + (grad_scene / (x * y * z))[:, :, None, None]
+        line = like.new_zeros(n, e, z) if grad_line is None else grad_line / (x * y)
+        # written NCDHW-contiguous: the broadcast sum alone would take its strides from the
+        # incoming BEV gradient (channels-last after the Swin block's permute)
+        out = plane.new_empty(n, e, x, y, z)
+        return torch.add(plane[..., None], line[:, :, None, None, :], out=out)  # (N, E, X, Y, Z)
+
+
 class TriplingAttentionFusion(nn.Module):
     """TAF on U (B, T, E, X, Y, Z) -> (B, T, E, X, Y, Z).
 
@@ -49,18 +78,19 @@ class TriplingAttentionFusion(nn.Module):
         b, t, e, x, y, z = u.shape
         frames = u.reshape(b * t, e, x, y, z)                                # (BT, E, X, Y, Z)
 
+        scene, bev_mean, height_mean = view_means(frames)     # (BT, E), (BT, E, X, Y), (BT, E, Z)
+
         # scene: GAP3D -> 1x1x1 conv+BN+ReLU -> TA over T
-        scene = self.scene_proj(frames.mean(dim=(2, 3, 4), keepdim=True))   # (BT, E, 1, 1, 1)
+        scene = self.scene_proj(scene[..., None, None, None])                # (BT, E, 1, 1, 1)
         scene = self.ta_scene(scene.view(b, t, e))                           # (B, T, E)
 
         # BEV: mean over Z -> Swin block on (X, Y) tokens -> TA per BEV cell over T
-        bev = frames.mean(dim=4).permute(0, 2, 3, 1)                         # (BT, X, Y, E)
-        bev = self.bev_block(bev)                                            # (BT, X, Y, E)
+        bev = self.bev_block(bev_mean.permute(0, 2, 3, 1))                   # (BT, X, Y, E)
         bev = bev.view(b, t, x, y, e).permute(0, 2, 3, 1, 4)                 # (B, X, Y, T, E)
         bev = self.ta_bev(bev)                                               # (B, X, Y, T, E)
 
         # height: mean over X, Y -> Conv1d over Z -> TA per z over T
-        height = self.height_proj(frames.mean(dim=(2, 3)))                   # (BT, E, Z)
+        height = self.height_proj(height_mean)                               # (BT, E, Z)
         height = height.view(b, t, e, z).permute(0, 3, 1, 2)                 # (B, Z, T, E)
         height = self.ta_height(height)                                      # (B, Z, T, E)
 
