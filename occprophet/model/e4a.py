@@ -15,8 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import (ConvNormAct, conv_in_fast_layout, crop_add, fast_conv_format, fold_time,
-                     pad_high_end)
+from .layers import ConvNormAct, crop_add, fast_conv_format, fold_time, pad_high_end
 from .taf import TriplingAttentionFusion
 
 

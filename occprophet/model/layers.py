@@ -98,7 +98,7 @@ def crop_add(a: torch.Tensor, b: torch.Tensor, size: tuple[int, int, int]) -> to
 
     Why: the backward of a plain crop zero-fills the whole uncropped gradient and then copies
     into it; here each cropped input's gradient is written once (zeros only in the cropped-off
-    tail), and one such tensor serves both inputs when they have the same shape.
+    tail).
     """
     return _CropAdd.apply(a, b, tuple(size))
 

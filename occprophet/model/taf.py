@@ -33,12 +33,9 @@ class _ViewMeans(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_scene, grad_plane, grad_line):
-        n, e, x, y, z = ctx.shape
-        like = next(g for g in (grad_scene, grad_plane, grad_line) if g is not None)
-        plane = like.new_zeros(n, e, x, y) if grad_plane is None else grad_plane / z
-        if grad_scene is not None:
-            plane = plane + (grad_scene / (x * y * z))[:, :, None, None]
-        line = like.new_zeros(n, e, z) if grad_line is None else grad_line / (x * y)
+        n, e, x, y, z = ctx.shape      # unused outputs' gradients arrive as zeros (materialized)
+        plane = grad_plane / z + (grad_scene / (x * y * z))[:, :, None, None]   # (N, E, X, Y)
+        line = grad_line / (x * y)                                               # (N, E, Z)
         # written NCDHW-contiguous: the broadcast sum alone would take its strides from the
         # incoming BEV gradient (channels-last after the Swin block's permute)
         out = plane.new_empty(n, e, x, y, z)
