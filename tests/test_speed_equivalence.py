@@ -390,6 +390,54 @@ def test_factored_upsample_conv_is_the_dense_one(plane_shape, z):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("norm,momentum,train", [("batch", 0.1, True), ("batch", None, True),
+                                                 ("batch", 0.1, False), ("group", None, True)])
+@pytest.mark.parametrize("keep", [None, (6, 4, 5), (5, 3, 4)])
+def test_factored_block_is_the_dense_one(norm, momentum, train, keep):
+    """crop(norm(conv(trilinear_x2(plane + line)))) -> act, with the norm's statistics worked
+    out from the two factors: values, gradients and BatchNorm's running statistics (float64)."""
+    from occprophet.model.e4a import upsample_block_factored
+
+    torch.manual_seed(0)
+    block = ConvNormAct(3, 4, kernel_size=3)
+    if norm == "group":
+        batch_norm_to_group_norm(block)
+    else:
+        block[1].momentum = momentum
+    block.double()
+    with torch.no_grad():   # non-trivial affine and running statistics
+        block[1].weight.uniform_(0.5, 2)
+        block[1].bias.uniform_(-1, 1)
+        if norm == "batch":
+            block[1].running_mean.uniform_(-1, 1)
+            block[1].running_var.uniform_(0.5, 2)
+    block.train(train)
+    dense_block = copy.deepcopy(block)
+    # a large shared offset that cancels in plane + line: the variance must not lose it
+    offset = 1e3
+    plane = (torch.randn(2, 3, 3, 2, dtype=torch.float64) + offset).requires_grad_()
+    line = (torch.randn(2, 3, 3, dtype=torch.float64) - offset).requires_grad_()
+    volume = plane[..., None] + line[:, :, None, None, :]
+    up = F.interpolate(volume, scale_factor=2, mode="trilinear", align_corners=False)
+    dense = torch.nn.Sequential.forward(dense_block, up)
+    if keep is not None:
+        dense = dense[..., :keep[0], :keep[1], :keep[2]]
+    fast = upsample_block_factored(block, plane, line, keep)
+    assert fast.shape == dense.shape and fast.is_contiguous()
+    torch.testing.assert_close(fast, dense, rtol=1e-9, atol=1e-9)
+    g = torch.randn_like(dense)
+    params = [block[0].weight, block[1].weight, block[1].bias]
+    dense_params = [dense_block[0].weight, dense_block[1].weight, dense_block[1].bias]
+    want = torch.autograd.grad(dense, (plane, line, *dense_params), g)
+    got = torch.autograd.grad(fast, (plane, line, *params), g)
+    # the conv's weight gradient is a sum over each factor (~offset) that cancels between the
+    # two: float64 rounding of ~offset-sized terms (2e-16 x offset each, ~1e3 terms) is its floor
+    for a, b in zip(got, want):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-11 * offset)
+    for a, b in zip(block.buffers(), dense_block.buffers()):
+        torch.testing.assert_close(a, b, rtol=1e-11 * offset, atol=1e-11 * offset)
+
+
 def test_copy_free_autograd_helpers_have_the_plain_gradients():
     """pad_high_end / crop_add / drop_leading / view_means: the values and the gradients of the
     plain ops (float64 gradcheck), whatever layout they are written in."""
