@@ -46,9 +46,12 @@ def _border_slices(size: int, keep: int | None = None) -> tuple[slice, slice, sl
                  for a, b in ((0, 1), (1, size - 1), (size - 1, size)))
 
 
-def _border_counts(size: int) -> tuple[int, int, int]:
-    """How many positions each border class (first / interior / last) of an axis has."""
-    return 1, size - 2, 1
+def _border_classes(size: int, like: torch.Tensor) -> torch.Tensor:
+    """(size, 3) indicator: which border class (first / interior / last) each position of an
+    axis (size >= 2) is in, in ``like``'s dtype and device."""
+    classes = torch.ones(size, dtype=torch.long, device=like.device)
+    classes[0], classes[-1] = 0, 2
+    return F.one_hot(classes, 3).to(like.dtype)
 
 
 class _BorderClassSum(torch.autograd.Function):
@@ -244,9 +247,8 @@ def _factored_moments(plane: torch.Tensor, line: torch.Tensor, pool,
     (sum_{z in class k} l_ij).
     """
     x, y, z = plane.shape[-2], plane.shape[-1], line.shape[-1]
-    wz = plane.new_tensor(_border_counts(z))                           # voxels per class
-    wxy = (plane.new_tensor(_border_counts(x))[:, None]
-           * plane.new_tensor(_border_counts(y))[None, :])             # (3, 3)
+    in_x, in_y, in_z = (_border_classes(n, plane) for n in (x, y, z))  # (n, 3) indicators
+    wz, wxy = in_z.sum(0), in_x.sum(0)[:, None] * in_y.sum(0)          # voxels per class
     count = members * x * y * z
 
     plane_sum = torch.einsum("nkc,k->nc", plane.sum((-2, -1)), wz)
@@ -257,9 +259,10 @@ def _factored_moments(plane: torch.Tensor, line: torch.Tensor, pool,
 
     square = (torch.einsum("nkc,k->nc", p.square().sum((-2, -1)), wz)
               + torch.einsum("nijc,ij->nc", q.square().sum(-1), wxy))
-    p_blocks = torch.stack([torch.stack([p[..., xs, ys].sum((-2, -1)) for ys in _border_slices(y)],
-                                        -1) for xs in _border_slices(x)], -2)  # (N, 3k, Co, 3i, 3j)
-    q_blocks = torch.stack([q[..., zs].sum(-1) for zs in _border_slices(z)], -1)  # (N,3i,3j,Co,3k)
+    # block sums as products with the class indicators (their backward writes each gradient
+    # once; slices' backward would zero-fill one plane-sized gradient per block)
+    p_blocks = torch.einsum("nkcxy,xi,yj->nkcij", p, in_x, in_y)       # (N, 3k, Co, 3i, 3j)
+    q_blocks = torch.einsum("nijcz,zk->nijck", q, in_z)                # (N, 3i, 3j, Co, 3k)
     cross = torch.einsum("nkcij,nijck->nc", p_blocks, q_blocks)
     return plane_mean + line_mean, pool(square + 2 * cross) / count
 
