@@ -64,10 +64,12 @@ def plain_convs():
         ConvNormAct.forward = saved
 
 
-def reference_e4a(m: E4A, feats: torch.Tensor) -> torch.Tensor:
-    """The U-Net of E4A, NCDHW throughout, each decoder ``Sequential(upsample, conv)`` called."""
+def reference_e4a(m: E4A, feats: torch.Tensor, last: int | None = None) -> torch.Tensor:
+    """The U-Net of E4A, NCDHW throughout, each decoder ``Sequential(upsample, conv)`` called;
+    with ``last``, the last ``last`` frames of its output."""
     with plain_convs():
-        return _reference_e4a(m, feats)
+        out = _reference_e4a(m, feats)
+    return out if last is None else out[:, out.shape[1] - last:]
 
 
 def _reference_e4a(m: E4A, feats: torch.Tensor) -> torch.Tensor:
@@ -218,6 +220,23 @@ def test_e4a_matches_reference(mode, norm, cin, t, grid, layers):
     x, g = torch.randn(1, t, cin, *grid), torch.randn(1, t, 8, *grid)
     assert e4a(x).shape == (1, t, 8, *grid)
     check_equivalent(e4a, E4A.forward, reference_e4a, x, g)
+
+
+@pytest.mark.numerics
+@pytest.mark.parametrize("mode", ["train", "eval"])
+@pytest.mark.parametrize("norm", ["batch", "group"])
+@pytest.mark.parametrize("cin,grid", [(5, (16, 16, 4)), (8, (16, 8, 10))])
+def test_e4a_last_frames_match_the_reference_cut(mode, norm, cin, grid):
+    """``E4A(x, last=k)``, which writes its top level for the last k frames only (two sequences:
+    the pick is per sequence), equals the last k frames of the whole output."""
+    torch.manual_seed(0)
+    e4a = E4A(cin, 8, timesteps=4, downsample_layers=3, window_size=4, channels_per_head=4)
+    if norm == "group":
+        batch_norm_to_group_norm(e4a)
+    e4a.train(mode == "train")
+    x, g = torch.randn(2, 4, cin, *grid), torch.randn(2, 3, 8, *grid)
+    check_equivalent(e4a, lambda m, v: E4A.forward(m, v, last=3),
+                     lambda m, v: reference_e4a(m, v, last=3), x, g)
 
 
 @pytest.mark.numerics

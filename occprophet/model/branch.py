@@ -14,7 +14,7 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from .e4a import make_e4a_factory
+from .e4a import E4A, make_e4a_factory
 from .forecaster import Forecaster
 from .layers import ConvNormAct, drop_leading, fold_time, run_checkpointed
 
@@ -60,8 +60,10 @@ class ForecastBranch(nn.Module):
         if self.refiner is None:
             return future
         slots = torch.cat([obs, future], dim=1)                          # (B, T+T', C, ...)
+        if isinstance(self.refiner, E4A):    # writes only the forecast slots at full resolution
+            return self._stage("refiner", self.refiner, slots, last=self.out_frames)
         refined = self._stage("refiner", self.refiner, slots)            # (B, T+T', C, ...)
         return drop_leading(refined, self.in_frames)                     # (B, T', C, ...)
 
-    def _stage(self, name: str, module: nn.Module, x: torch.Tensor) -> torch.Tensor:
-        return run_checkpointed(module, x, enabled=name in self.checkpoint_stages)
+    def _stage(self, name: str, module: nn.Module, x: torch.Tensor, **kwargs) -> torch.Tensor:
+        return run_checkpointed(module, x, enabled=name in self.checkpoint_stages, **kwargs)

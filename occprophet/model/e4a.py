@@ -15,7 +15,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import ConvNormAct, crop_add, fast_conv_format, fold_time, pad_high_end
+from .layers import (ConvNormAct, crop_add, drop_leading, fast_conv_format, fold_time,
+                     pad_high_end)
 from .taf import TriplingAttentionFusion
 
 
@@ -142,12 +143,16 @@ def _factored_conv(conv: nn.Conv3d, plane: torch.Tensor,
 
 
 def upsample_block_factored(block: nn.Sequential, plane: torch.Tensor, line: torch.Tensor,
-                            keep: tuple[int, int, int] | None = None) -> torch.Tensor:
+                            keep: tuple[int, int, int] | None = None,
+                            samples: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                            ) -> torch.Tensor:
     """``block(trilinear_x2(plane + line))[..., :keep]`` for the decoder's ConvNormAct ``block``
     (3x3x3 conv -> BatchNorm3d / GroupNorm -> activation), never building the pre-norm volume.
 
-    plane (N, E, X, Y), line (N, E, Z) -> (N, Co, *keep) (``keep`` None: (2X, 2Y, 2Z)), NCDHW;
-    with any other norm the whole (N, Co, 2X, 2Y, 2Z) volume, for the caller to crop.
+    plane (N, E, X, Y), line (N, E, Z) -> (N', Co, *keep) (``keep`` None: (2X, 2Y, 2Z)),
+    NCDHW; with any other norm the whole (N', Co, 2X, 2Y, 2Z) volume, for the caller to crop.
+    ``samples`` (N, ...) -> (N', ...) picks the samples that are written (default: all); the
+    norm's statistics still cover all N, as a norm of the whole batch followed by the pick does.
 
     Why: the conv's output is plane_out[cz] + line_out[cx, cy] (:func:`_factored_conv`), so the
     norm's statistics over the whole volume follow from sums over the two factors
@@ -167,11 +172,13 @@ def upsample_block_factored(block: nn.Sequential, plane: torch.Tensor, line: tor
         x = _BorderClassSum.apply(plane_out, line_out)                 # (N, Co, X', Y', Z')
         for layer in rest:
             x = layer(x)
-        return x                                     # the whole volume: the caller crops
+        return x if samples is None else samples(x)  # the whole volume: the caller crops
     scale, shift = _norm_affine(norm, plane_out, line_out)             # (N, Co) each
     plane_out = torch.addcmul(shift[:, None, :, None, None], plane_out,
                               scale[:, None, :, None, None])
     line_out = line_out * scale[:, None, None, :, None]
+    if samples is not None:
+        plane_out, line_out = samples(plane_out), samples(line_out)
     x = _BorderClassSum.apply(plane_out, line_out, keep)               # (N, Co, *keep)
     for layer in rest[1:]:                                             # the activation
         x = layer(x)
@@ -352,8 +359,13 @@ class E4A(nn.Module):
                 nn.Upsample(scale_factor=2, mode="trilinear", align_corners=False),
                 ConvNormAct(width, width // 2, kernel_size=3)))
 
-    def forward(self, feats: torch.Tensor) -> torch.Tensor:
+    def forward(self, feats: torch.Tensor, last: int | None = None) -> torch.Tensor:
+        """(B, T, Cin, X, Y, Z) -> (B, T, C, X, Y, Z); with ``last``, only the last ``last``
+        frames of the output (B, last, C, X, Y, Z): the Refiner's observed slots are
+        discarded, so the full-resolution top level is written for the forecast slots only
+        (its norm's statistics still cover every frame)."""
         x, b, t = fold_time(feats)                                   # (BT, Cin, X, Y, Z)
+        dropped = 0 if last is None else t - last                    # leading frames cut
         rewrite = self.exact_rewrites and x.device.type != "meta"
         size = x.shape[-3:]
         pad = [padded_size(s, self.divisor) - s for s in size]
@@ -378,9 +390,15 @@ class E4A(nn.Module):
             if rewrite and not fusion.residual and _factorizable(up):
                 # TAF's output is plane[x, y] + line[z]: never broadcast it to the volume
                 plane, line = fusion.views(u)                 # (B, T, X', Y', E), (B, T, Z', E)
+                picked = level == top and dropped > 0
                 x = upsample_block_factored(up[1], plane.flatten(0, 1).permute(0, 3, 1, 2),
                                             line.flatten(0, 1).transpose(1, 2),
-                                            keep=size if level == top else None)
+                                            keep=size if level == top else None,
+                                            samples=(lambda v: _frames_from(v, b, dropped))
+                                            if picked else None)
+                if picked:                                           # (B * last, E_i/2, ...)
+                    skip = _frames_from(skip, b, dropped)
+                    dropped = 0
             else:                                                    # (BT, E_i/2, 2X', ...)
                 x = _upsample_conv(up, fusion(u).flatten(0, 1))      # (BT, E_i/2, 2x ...)
             if level == top:                # unpad before the last skip: no padded sum to crop
@@ -388,7 +406,8 @@ class E4A(nn.Module):
             else:
                 x = x + skip
 
-        return x.reshape(b, t, *x.shape[1:])                         # (B, T, C, X, Y, Z)
+        x = x.reshape(b, -1, *x.shape[1:])                           # (B, T, C, X, Y, Z)
+        return drop_leading(x, dropped) if dropped else x            # (B, last, C, ...)
 
     def _padded_in_proj(self, x: torch.Tensor, pad: list[int], rewrite: bool) -> torch.Tensor:
         """``in_proj(zero_pad_high_end(x, pad))``; (BT, Cin, X, Y, Z) -> (BT, C, Xp, Yp, Zp).
@@ -415,6 +434,12 @@ class E4A(nn.Module):
         for layer in list(block)[1:]:                                # norm, act
             x = layer(x)
         return x
+
+
+def _frames_from(x: torch.Tensor, b: int, first: int) -> torch.Tensor:
+    """(B*T, ...) time-folded -> (B*(T - first), ...): each sequence's frames from ``first`` on
+    (its backward writes zeros only into the dropped frames)."""
+    return drop_leading(x.unflatten(0, (b, -1)), first).flatten(0, 1)
 
 
 def _conv_outputs(length: int, conv: nn.Conv3d, axis: int) -> int:

@@ -221,8 +221,9 @@ class DeformableConv2d(DeformConv2d):
         return super().forward(x.float(), offset.float())         # (B, Cout, H, W), fp32
 
 
-def run_checkpointed(module: nn.Module, *inputs: torch.Tensor, enabled: bool = True) -> torch.Tensor:
-    """``module(*inputs)``, recomputed in the backward pass instead of keeping its activations.
+def run_checkpointed(module: nn.Module, *inputs: torch.Tensor, enabled: bool = True,
+                     **kwargs) -> torch.Tensor:
+    """``module(*inputs, **kwargs)``, recomputed in the backward pass instead of keeping its activations.
 
     Non-reentrant ``torch.utils.checkpoint`` (works under DDP and autocast, and with inputs that
     do not require grad).  Off outside autograd (eval / no_grad, the meta device): a plain call.
@@ -232,8 +233,8 @@ def run_checkpointed(module: nn.Module, *inputs: torch.Tensor, enabled: bool = T
     the outputs and gradients, equal those of the plain call.
     """
     if not (enabled and module.training):
-        return module(*inputs)
-    return checkpoint_call(_FirstCallUpdatesStats(module), *inputs, enabled=enabled)
+        return module(*inputs, **kwargs)
+    return checkpoint_call(_FirstCallUpdatesStats(module, kwargs), *inputs, enabled=enabled)
 
 
 def checkpoint_call(fn, *inputs: torch.Tensor, enabled: bool = True) -> torch.Tensor:
@@ -251,20 +252,20 @@ class _FirstCallUpdatesStats:
     """Calls ``module``; from the second call on (the backward's recompute) every BatchNorm's
     running buffers are put back as they were, so the batch updates them only once."""
 
-    def __init__(self, module: nn.Module) -> None:
-        self.module, self.calls = module, 0
+    def __init__(self, module: nn.Module, kwargs: dict | None = None) -> None:
+        self.module, self.kwargs, self.calls = module, kwargs or {}, 0
 
     def __call__(self, *inputs: torch.Tensor) -> torch.Tensor:
         self.calls += 1
         if self.calls == 1:
-            return self.module(*inputs)
+            return self.module(*inputs, **self.kwargs)
         norms = [m for m in self.module.modules()
                  if isinstance(m, nn.modules.batchnorm._BatchNorm) and m.training
                  and m.track_running_stats]
         saved = [[b.clone() for b in (m.running_mean, m.running_var, m.num_batches_tracked)
                   if b is not None] for m in norms]
         try:
-            return self.module(*inputs)
+            return self.module(*inputs, **self.kwargs)
         finally:   # also when the recompute stops early (non-reentrant checkpoint does)
             with torch.no_grad():
                 for m, buffers in zip(norms, saved):
