@@ -458,9 +458,9 @@ def test_factored_block_is_the_dense_one(norm, momentum, train, keep):
 
 
 def test_copy_free_autograd_helpers_have_the_plain_gradients():
-    """pad_high_end / crop_add / drop_leading / view_means: the values and the gradients of the
-    plain ops (float64 gradcheck), whatever layout they are written in."""
-    from occprophet.model.layers import crop_add, drop_leading, pad_high_end
+    """pad_high_end / pad_and_pick / crop_add / drop_leading / view_means: the values and the
+    gradients of the plain ops (float64 gradcheck), whatever layout they are written in."""
+    from occprophet.model.layers import crop_add, drop_leading, pad_and_pick, pad_high_end
     from occprophet.model.taf import view_means
 
     torch.manual_seed(0)
@@ -470,6 +470,15 @@ def test_copy_free_autograd_helpers_have_the_plain_gradients():
         assert padded.is_contiguous(memory_format=layout)
         assert torch.equal(padded, F.pad(x, (0, 2, 0, 0, 0, 1)))
         assert torch.autograd.gradcheck(lambda v: pad_high_end(v, [1, 0, 2], layout), (x,))
+        for batch in (1, 2):           # (B*T, ...) with T = 2 / 1; frames from 1 on
+            padded, picked = pad_and_pick(x, [1, 0, 2], layout, batch, 1 if batch == 1 else 0)
+            assert torch.equal(padded, F.pad(x, (0, 2, 0, 0, 0, 1)))
+            assert torch.equal(picked, x[1:] if batch == 1 else x)
+            assert torch.autograd.gradcheck(
+                lambda v: pad_and_pick(v, [1, 0, 2], layout, batch, 1 if batch == 1 else 0), (x,))
+    frames = torch.randn(6, 2, 3, 4, 5, dtype=torch.float64, requires_grad=True)  # B 2 x T 3
+    assert torch.equal(pad_and_pick(frames, [0, 1, 0], CL, 2, 2)[1], frames[[2, 5]])
+    assert torch.autograd.gradcheck(lambda v: pad_and_pick(v, [0, 1, 0], CL, 2, 2), (frames,))
     big = torch.randn(2, 3, 4, 6, 8, dtype=torch.float64, requires_grad=True)
     size = tuple(x.shape[-3:])
     assert torch.equal(crop_add(big, x, size), big[..., :3, :4, :5] + x)

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .layers import (ConvNormAct, crop_add, drop_leading, fast_conv_format, fold_time,
-                     pad_high_end)
+                     pad_and_pick, pad_high_end)
 from .taf import TriplingAttentionFusion
 
 
@@ -374,30 +374,37 @@ class E4A(nn.Module):
         lazy_pad = rewrite and isinstance(self.in_proj, nn.Identity) and any(pad)
         x = x if lazy_pad else self._padded_in_proj(x, pad, rewrite)  # (BT, C, Xp, Yp, Zp)
 
-        skips = []
+        top = len(self.decoder) - 1
+        # only the kept frames of the top level are written (factored top level, below)
+        pick_at_top = (dropped > 0 and rewrite and not self.fusions[top].residual
+                       and _factorizable(self.decoder[top]))
+        skips, picked = [], False                    # picked: skips[0] holds the kept frames
         for level, down in enumerate(self.encoder):
             skips.append(x)
             if level == 0 and lazy_pad:
-                first = _conv_of_zero_padded(down, x, pad)
-                x = down(F.pad(x, (0, pad[2], 0, pad[1], 0, pad[0]))) if first is None else first
+                first = _conv_of_zero_padded(down, x, pad, (b, dropped) if pick_at_top else None)
+                if first is None:
+                    x = down(F.pad(x, (0, pad[2], 0, pad[1], 0, pad[0])))
+                else:
+                    x, skips[0] = first
+                    picked = pick_at_top
             else:
                 x = down(x)                                          # (BT, 2C', X'/2, ...)
 
-        top = len(self.decoder) - 1
         levels = zip(self.fusions, self.decoder, reversed(skips))
         for level, (fusion, up, skip) in enumerate(levels):
             u = x.view(b, t, *x.shape[1:])                           # (B, T, E_i, X', Y', Z')
             if rewrite and not fusion.residual and _factorizable(up):
                 # TAF's output is plane[x, y] + line[z]: never broadcast it to the volume
                 plane, line = fusion.views(u)                 # (B, T, X', Y', E), (B, T, Z', E)
-                picked = level == top and dropped > 0
+                at_top = level == top and pick_at_top
                 x = upsample_block_factored(up[1], plane.flatten(0, 1).permute(0, 3, 1, 2),
                                             line.flatten(0, 1).transpose(1, 2),
                                             keep=size if level == top else None,
                                             samples=(lambda v: _frames_from(v, b, dropped))
-                                            if picked else None)
-                if picked:                                           # (B * last, E_i/2, ...)
-                    skip = _frames_from(skip, b, dropped)
+                                            if at_top else None)
+                if at_top:                                           # (B * last, E_i/2, ...)
+                    skip = skip if picked else _frames_from(skip, b, dropped)
                     dropped = 0
             else:                                                    # (BT, E_i/2, 2X', ...)
                 x = _upsample_conv(up, fusion(u).flatten(0, 1))      # (BT, E_i/2, 2x ...)
@@ -456,14 +463,16 @@ def _live_length(size: int, padded: int, conv: nn.Conv3d, axis: int) -> int:
     return min(padded, max(size, s * (live - 1) + k - 2 * p))
 
 
-def _conv_of_zero_padded(down: nn.Module, unpadded: torch.Tensor,
-                         pad: list[int]) -> torch.Tensor | None:
-    """``down(zero_pad_high_end(unpadded, pad))`` for a bias-free ConvNormAct, with the conv run
-    only as far as its outputs read real voxels: the rest are exact zeros, padded in before the
-    norm (which, in training, still sees the whole padded volume).  The conv's input, kept for
-    the backward, is the real volume plus the few zeros its live outputs read (at the paper grid:
-    the Refiner's first down-sampling conv on Z 11 instead of 16, and no 16-deep copy at all).
-    None if ``down`` is not such a block."""
+def _conv_of_zero_padded(down: nn.Module, unpadded: torch.Tensor, pad: list[int],
+                         frames: tuple[int, int] | None = None,
+                         ) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """``(down(zero_pad_high_end(unpadded, pad)), skip)`` for a bias-free ConvNormAct, with the
+    conv run only as far as its outputs read real voxels: the rest are exact zeros, padded in
+    before the norm (which, in training, still sees the whole padded volume).  The conv's input,
+    kept for the backward, is the real volume plus the few zeros its live outputs read (at the
+    paper grid: the Refiner's first down-sampling conv on Z 11 instead of 16, and no 16-deep copy
+    at all).  ``skip`` is ``unpadded``, or with ``frames`` = (B, dropped) each sequence's frames
+    from ``dropped`` on (:func:`.layers.pad_and_pick`).  None if ``down`` is not such a block."""
     conv, *norm_act = down
     if (not isinstance(conv, nn.Conv3d) or conv.bias is not None or conv.padding_mode != "zeros"
             or conv.dilation != (1, 1, 1)):
@@ -474,13 +483,17 @@ def _conv_of_zero_padded(down: nn.Module, unpadded: torch.Tensor,
     # the pad is a copy anyway, so it writes channels-last on CPU, where this conv's backward
     # is then ~2x faster and skips a reorder copy of its input-sized gradient (NCDHW does both)
     layout = torch.channels_last_3d if unpadded.device.type == "cpu" else torch.contiguous_format
-    x = pad_high_end(unpadded, [n - s for n, s in zip(live, size)], layout)
+    zeros = [n - s for n, s in zip(live, size)]
+    if frames is None:
+        x, skip = pad_high_end(unpadded, zeros, layout), unpadded
+    else:
+        x, skip = pad_and_pick(unpadded, zeros, layout, *frames)
     x = conv(x)                                                      # (BT, C', live outputs)
     outputs = [_conv_outputs(full, conv, a) for a, full in enumerate(padded)]
     x = pad_high_end(x, [n - s for n, s in zip(outputs, x.shape[2:])])  # NCDHW for the norm
     for layer in norm_act:
         x = layer(x)
-    return x
+    return x, skip
 
 
 def make_e4a_factory(embed_dims: int = 32, downsample_layers: int = 3,

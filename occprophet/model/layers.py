@@ -93,6 +93,20 @@ def pad_high_end(x: torch.Tensor, pad: list[int],
     return _PadHighEnd.apply(x, shape, memory_format)
 
 
+def pad_and_pick(x: torch.Tensor, pad: list[int], memory_format: torch.memory_format,
+                 batch: int, dropped: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(pad_high_end(x, pad, memory_format), frames of x)`` for a time-folded (B*T, C, X, Y, Z)
+    ``x`` read twice: zero-padded (a conv's input) and as each sequence's frames from
+    ``dropped`` on (a skip; a view when ``batch`` is 1).
+
+    Why one function: the backward writes x's gradient once -- the padded gradient cropped
+    into one NCDHW buffer, the frames' gradient added in place -- where autograd would make the
+    frames' full-size zero-padded gradient and then a third buffer for the sum of the two.
+    """
+    shape = (*x.shape[:-3], *(n + p for n, p in zip(x.shape[-3:], pad)))
+    return _PadAndPick.apply(x, shape, memory_format, batch, dropped)
+
+
 def crop_add(a: torch.Tensor, b: torch.Tensor, size: tuple[int, int, int]) -> torch.Tensor:
     """``a[..., :X, :Y, :Z] + b[..., :X, :Y, :Z]`` (X, Y, Z = ``size``), NCDHW.
 
@@ -131,6 +145,23 @@ class _PadHighEnd(torch.autograd.Function):
     def backward(ctx, grad):
         x, y, z = ctx.size
         return grad[..., :x, :y, :z], None, None
+
+
+class _PadAndPick(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, shape, memory_format, batch, dropped):
+        ctx.shape, ctx.batch, ctx.dropped = x.shape, batch, dropped
+        picked = x.unflatten(0, (batch, -1))[:, dropped:].flatten(0, 1)
+        return _zero_padded(x, shape, memory_format), picked
+
+    @staticmethod
+    def backward(ctx, grad_padded, grad_picked):
+        x, y, z = ctx.shape[-3:]
+        out = grad_picked.new_empty(ctx.shape)                     # NCDHW
+        out.copy_(grad_padded[..., :x, :y, :z])
+        out.unflatten(0, (ctx.batch, -1))[:, ctx.dropped:].add_(
+            grad_picked.unflatten(0, (ctx.batch, -1)))
+        return out, None, None, None, None
 
 
 class _CropAdd(torch.autograd.Function):
