@@ -415,7 +415,7 @@ def test_factored_upsample_conv_is_the_dense_one(plane_shape, z):
 def test_factored_block_is_the_dense_one(norm, momentum, train, keep):
     """crop(norm(conv(trilinear_x2(plane + line)))) -> act, with the norm's statistics worked
     out from the two factors: values, gradients and BatchNorm's running statistics (float64)."""
-    from occprophet.model.e4a import upsample_block_factored
+    from occprophet.model.e4a import FACTORED_NORM_MIN_DEPTH, upsample_block_factored
 
     torch.manual_seed(0)
     block = ConvNormAct(3, 4, kernel_size=3)
@@ -435,7 +435,8 @@ def test_factored_block_is_the_dense_one(norm, momentum, train, keep):
     # a large shared offset that cancels in plane + line: the variance must not lose it
     offset = 1e3
     plane = (torch.randn(2, 3, 3, 2, dtype=torch.float64) + offset).requires_grad_()
-    line = (torch.randn(2, 3, 3, dtype=torch.float64) - offset).requires_grad_()
+    line = (torch.randn(2, 3, 4, dtype=torch.float64) - offset).requires_grad_()
+    assert 2 * line.shape[-1] >= FACTORED_NORM_MIN_DEPTH       # the norm runs on the factors
     volume = plane[..., None] + line[:, :, None, None, :]
     up = F.interpolate(volume, scale_factor=2, mode="trilinear", align_corners=False)
     dense = torch.nn.Sequential.forward(dense_block, up)
