@@ -202,6 +202,16 @@ def test_taf_output_memory_format_contract():
 
 # --------------------------------------------------------------------------- E4A
 
+@pytest.fixture
+def factored_norm_everywhere(monkeypatch):
+    """The decoder's norms run on the factors at every level (by default only volumes as large
+    as the paper's do, which no test shape here is)."""
+    from occprophet.model import e4a
+
+    monkeypatch.setattr(e4a, "FACTORED_NORM_MIN_DEPTH", 0)
+    monkeypatch.setattr(e4a, "FACTORED_NORM_MIN_VOXELS", 0)
+
+
 @pytest.mark.numerics
 @pytest.mark.parametrize("mode", ["train", "eval"])
 @pytest.mark.parametrize("norm", ["batch", "group"])
@@ -211,7 +221,10 @@ def test_taf_output_memory_format_contract():
                                                 (8, 3, (16, 8, 10), 3),
                                                 # identity in-projection, every axis padded
                                                 (8, 2, (7, 9, 5), 2)])
-def test_e4a_matches_reference(mode, norm, cin, t, grid, layers):
+@pytest.mark.parametrize("factored", [False, True])
+def test_e4a_matches_reference(mode, norm, cin, t, grid, layers, factored, request):
+    if factored:
+        request.getfixturevalue("factored_norm_everywhere")
     torch.manual_seed(0)
     e4a = E4A(cin, 8, timesteps=t, downsample_layers=layers, window_size=4, channels_per_head=4)
     if norm == "group":
@@ -226,7 +239,7 @@ def test_e4a_matches_reference(mode, norm, cin, t, grid, layers):
 @pytest.mark.parametrize("mode", ["train", "eval"])
 @pytest.mark.parametrize("norm", ["batch", "group"])
 @pytest.mark.parametrize("cin,grid", [(5, (16, 16, 4)), (8, (16, 8, 10))])
-def test_e4a_last_frames_match_the_reference_cut(mode, norm, cin, grid):
+def test_e4a_last_frames_match_the_reference_cut(mode, norm, cin, grid, factored_norm_everywhere):
     """``E4A(x, last=k)``, which writes its top level for the last k frames only (two sequences:
     the pick is per sequence), equals the last k frames of the whole output."""
     torch.manual_seed(0)
@@ -412,10 +425,10 @@ def test_factored_upsample_conv_is_the_dense_one(plane_shape, z):
 @pytest.mark.parametrize("norm,momentum,train", [("batch", 0.1, True), ("batch", None, True),
                                                  ("batch", 0.1, False), ("group", None, True)])
 @pytest.mark.parametrize("keep", [None, (6, 4, 5), (5, 3, 4)])
-def test_factored_block_is_the_dense_one(norm, momentum, train, keep):
+def test_factored_block_is_the_dense_one(norm, momentum, train, keep, factored_norm_everywhere):
     """crop(norm(conv(trilinear_x2(plane + line)))) -> act, with the norm's statistics worked
     out from the two factors: values, gradients and BatchNorm's running statistics (float64)."""
-    from occprophet.model.e4a import FACTORED_NORM_MIN_DEPTH, upsample_block_factored
+    from occprophet.model.e4a import upsample_block_factored
 
     torch.manual_seed(0)
     block = ConvNormAct(3, 4, kernel_size=3)
@@ -436,7 +449,6 @@ def test_factored_block_is_the_dense_one(norm, momentum, train, keep):
     offset = 1e3
     plane = (torch.randn(2, 3, 3, 2, dtype=torch.float64) + offset).requires_grad_()
     line = (torch.randn(2, 3, 4, dtype=torch.float64) - offset).requires_grad_()
-    assert 2 * line.shape[-1] >= FACTORED_NORM_MIN_DEPTH       # the norm runs on the factors
     volume = plane[..., None] + line[:, :, None, None, :]
     up = F.interpolate(volume, scale_factor=2, mode="trilinear", align_corners=False)
     dense = torch.nn.Sequential.forward(dense_block, up)

@@ -142,12 +142,14 @@ def _factored_conv(conv: nn.Conv3d, plane: torch.Tensor,
     return plane_out, line_out
 
 
-#: the shallowest output (Z') whose norm runs on the factors: each of the ~12 passes over the
-#: plane factor (N, 3, Co, X', Y') costs 3 / Z' of a pass over the volume, against the ~6 volume
-#: passes of the norm it replaces, so it pays from Z' ~ 6 (measured: at Z' 4, the cpu-smoke /
-#: cpu-demo grids, the small ops made the train step 10-20 % slower; at the paper's 8 and 16 it
-#: is faster)
+#: the smallest outputs (Z' deep, X'Y'Z' voxels per sample) whose norm runs on the factors: each
+#: of its ~12 passes over the plane factor (N, 3, Co, X', Y') costs 3 / Z' of a pass over the
+#: volume, against the ~6 volume passes of the norm it replaces, so it pays from Z' ~ 6; and its
+#: ~40 small ops cost more than a small volume's passes (measured, cpu-smoke train step with the
+#: factored norm at its 16 x 16 x 8 top level: 6-12 % slower; the paper's 64 x 64 x 8 and
+#: 128 x 128 x 16 levels: faster)
 FACTORED_NORM_MIN_DEPTH = 8
+FACTORED_NORM_MIN_VOXELS = 32768
 
 
 def upsample_block_factored(block: nn.Sequential, plane: torch.Tensor, line: torch.Tensor,
@@ -171,14 +173,15 @@ def upsample_block_factored(block: nn.Sequential, plane: torch.Tensor, line: tor
     the crop's zero-filled gradient cost).  The statistics still cover the whole padded volume,
     as the literal ``crop(norm(conv(...)))`` computes them, and training-mode BatchNorm updates
     its running statistics as ``nn.BatchNorm3d`` does.  Any other norm (e.g. SyncBatchNorm
-    under DDP), and volumes shallower than ``FACTORED_NORM_MIN_DEPTH``, run the block's own
-    layers on the factored conv's whole volume.
+    under DDP), and volumes below ``FACTORED_NORM_MIN_DEPTH`` / ``FACTORED_NORM_MIN_VOXELS``,
+    run the block's own layers on the factored conv's whole volume.
     """
     conv, *rest = block
     plane_out, line_out = _factored_conv(conv, plane, line)
     norm = rest[0] if rest else None
     if (type(norm) not in (nn.BatchNorm3d, nn.GroupNorm)
-            or line_out.shape[-1] < FACTORED_NORM_MIN_DEPTH):
+            or line_out.shape[-1] < FACTORED_NORM_MIN_DEPTH
+            or _volume(plane_out, line_out) < FACTORED_NORM_MIN_VOXELS):
         x = _BorderClassSum.apply(plane_out, line_out)                 # (N, Co, X', Y', Z')
         for layer in rest:
             x = layer(x)
