@@ -160,7 +160,8 @@ def upsample_block_factored(block: nn.Sequential, plane: torch.Tensor, line: tor
     (3x3x3 conv -> BatchNorm3d / GroupNorm -> activation), never building the pre-norm volume.
 
     plane (N, E, X, Y), line (N, E, Z) -> (N', Co, *keep) (``keep`` None: (2X, 2Y, 2Z)),
-    NCDHW; with any other norm the whole (N', Co, 2X, 2Y, 2Z) volume, for the caller to crop.
+    NCDHW; on the fallback path (last sentence) the whole (N', Co, 2X, 2Y, 2Z) volume, for the
+    caller to crop.
     ``samples`` (N, ...) -> (N', ...) picks the samples that are written (default: all); the
     norm's statistics still cover all N, as a norm of the whole batch followed by the pick does.
 
@@ -333,8 +334,11 @@ class E4A(nn.Module):
     there: bias-free conv), and each decoder level upsamples and convolves TAF's two factors
     (plane + line) instead of their broadcast volume (:func:`upsample_conv_factored`), and with
     an identity input projection the padded input is never built: the first down-sampling conv
-    runs only as far as its outputs read real voxels (:func:`_conv_of_zero_padded`).  The
-    function is the same, only float rounding differs.  Off,
+    runs only as far as its outputs read real voxels (:func:`_conv_of_zero_padded`); on large
+    volumes each decoder level's norm works on those factors, so the top level writes only the
+    kept (cropped; with ``forward(..., last=k)`` the last k frames') voxels
+    (:func:`upsample_block_factored`).  The function is the same, only float rounding differs.
+    Off,
     and always on the ``meta`` device (where ``profiling`` counts FLOPs), the literal
     formulation runs, so the counted MACs stay the architecture's (the figure the paper
     reports), not the smaller executed ones.
