@@ -88,7 +88,7 @@ def test_stage_shapes_at_paper_size():
     assert shapes["lift"] == (1, 3, 64, 128, 128, 10)
     assert shapes["observer"] == (1, 3, 32, 128, 128, 10)
     assert shapes["forecaster"] == (1, 6, 32, 128, 128, 10)
-    assert shapes["refiner"] == (1, 9, 32, 128, 128, 10)
+    assert shapes["refiner"] == (1, 6, 32, 128, 128, 10)      # the forecast slots (last=T')
     assert shapes["branch"] == (1, 6, 32, 128, 128, 10)
     assert shapes["occupancy_head"] == (1, 6, 2, 128, 128, 10)
     assert shapes["flow_head"] == (1, 6, 3, 128, 128, 10)

@@ -206,10 +206,10 @@ def test_taf_output_memory_format_contract():
 def factored_norm_everywhere(monkeypatch):
     """The decoder's norms run on the factors at every level (by default only volumes as large
     as the paper's do, which no test shape here is)."""
-    from occprophet.model import e4a
+    from occprophet.model import factored
 
-    monkeypatch.setattr(e4a, "FACTORED_NORM_MIN_DEPTH", 0)
-    monkeypatch.setattr(e4a, "FACTORED_NORM_MIN_VOXELS", 0)
+    monkeypatch.setattr(factored, "FACTORED_NORM_MIN_DEPTH", 0)
+    monkeypatch.setattr(factored, "FACTORED_NORM_MIN_VOXELS", 0)
 
 
 @pytest.mark.numerics
@@ -403,7 +403,7 @@ def test_branch_matches_stored_64ce502_reference():
 @pytest.mark.parametrize("plane_shape,z", [((5, 4, 3), 1), ((2, 4, 1), 3), ((3, 2, 2), 2)])
 def test_factored_upsample_conv_is_the_dense_one(plane_shape, z):
     """conv(trilinear_x2(plane[x, y] + line[z])) from 2-D / 1-D convs, incl. axes of size 1."""
-    from occprophet.model.e4a import upsample_conv_factored
+    from occprophet.model.factored import upsample_conv_factored
 
     torch.manual_seed(0)
     e, x, y = plane_shape
@@ -428,7 +428,7 @@ def test_factored_upsample_conv_is_the_dense_one(plane_shape, z):
 def test_factored_block_is_the_dense_one(norm, momentum, train, keep, factored_norm_everywhere):
     """crop(norm(conv(trilinear_x2(plane + line)))) -> act, with the norm's statistics worked
     out from the two factors: values, gradients and BatchNorm's running statistics (float64)."""
-    from occprophet.model.e4a import upsample_block_factored
+    from occprophet.model.factored import upsample_block_factored
 
     torch.manual_seed(0)
     block = ConvNormAct(3, 4, kernel_size=3)
