@@ -70,7 +70,7 @@ class TriplingAttentionFusion(nn.Module):
         Returns ``plane`` = BEV + scene (B, T, X, Y, E) and ``line`` = height (B, T, Z, E), both
         contiguous.  The E4A decoder consumes these instead of the broadcast volume: upsampling
         and the 3x3x3 conv of a sum of a plane and a line factor into 2-D and 1-D ops
-        (``e4a.upsample_conv_factored``), which is where most of the branch's time went.
+        (``factored.upsample_conv_factored``), which is where most of the branch's time went.
         """
         b, t, e, x, y, z = u.shape
         frames = u.reshape(b * t, e, x, y, z)                                # (BT, E, X, Y, Z)
