@@ -89,8 +89,7 @@ def pad_high_end(x: torch.Tensor, pad: list[int],
     ``contiguous(memory_format=...)``), and the backward is a view of the incoming gradient,
     not a copy: whoever needs another layout converts it once.
     """
-    shape = (*x.shape[:-3], *(n + p for n, p in zip(x.shape[-3:], pad)))
-    return _PadHighEnd.apply(x, shape, memory_format)
+    return _PadHighEnd.apply(x, _padded_shape(x, pad), memory_format)
 
 
 def pad_and_pick(x: torch.Tensor, pad: list[int], memory_format: torch.memory_format,
@@ -103,8 +102,7 @@ def pad_and_pick(x: torch.Tensor, pad: list[int], memory_format: torch.memory_fo
     into one NCDHW buffer, the frames' gradient added in place -- where autograd would make the
     frames' full-size zero-padded gradient and then a third buffer for the sum of the two.
     """
-    shape = (*x.shape[:-3], *(n + p for n, p in zip(x.shape[-3:], pad)))
-    return _PadAndPick.apply(x, shape, memory_format, batch, dropped)
+    return _PadAndPick.apply(x, _padded_shape(x, pad), memory_format, batch, dropped)
 
 
 def crop_add(a: torch.Tensor, b: torch.Tensor, size: tuple[int, int, int]) -> torch.Tensor:
@@ -121,6 +119,11 @@ def drop_leading(x: torch.Tensor, count: int, dim: int = 1) -> torch.Tensor:
     """``x.narrow(dim, count, x.shape[dim] - count)`` (a view) whose backward writes zeros only
     into the dropped slots, instead of zero-filling the whole gradient and copying into it."""
     return _DropLeading.apply(x, count, dim)
+
+
+def _padded_shape(x: torch.Tensor, pad: list[int]) -> tuple[int, ...]:
+    """The shape of (N, C, X, Y, Z) ``x`` after ``pad`` more voxels at the high end of X, Y, Z."""
+    return (*x.shape[:-3], *(n + p for n, p in zip(x.shape[-3:], pad)))
 
 
 def _zero_padded(x: torch.Tensor, shape: tuple[int, ...],
