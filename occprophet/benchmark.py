@@ -10,7 +10,7 @@ Parts: ``voxel-branch`` is one forecasting branch (Observer -> Forecaster -> Ref
 occupancy one) on a random F_motion (B, T, lift_channels + 6, X', Y', Z'), loss = a fixed linear
 read-out of its output; ``model`` is the whole model on ``random_batch(cfg)`` with its own loss
 and the trainer's grad clip.  A train step is zero_grad + forward + loss + backward (+ clip) +
-AdamW step, in training mode; a forward is one ``torch.no_grad`` eval-mode call.
+fused AdamW step (the optimizer training builds), in training mode; a forward is one ``torch.no_grad`` eval-mode call.
 
 Why a subprocess per measurement: on CPU the only honest peak-memory figure is the peak RSS of
 a process that did nothing else (``ru_maxrss`` is a lifetime high-water mark, and the allocator
@@ -119,7 +119,10 @@ def measure_once(part: str, phase: str, preset: str, overrides: list[str], devic
     else:
         module.train()
         params = [p for p in module.parameters() if p.requires_grad]
-        optimizer = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay)
+        # the optimizer training builds (fused AdamW, one kernel over every tensor): a per-tensor
+        # loop here would time ~1000 small ops per step that no training run executes
+        optimizer = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
+                                      fused=True)
 
         def step() -> None:
             optimizer.zero_grad(set_to_none=True)

@@ -52,10 +52,13 @@ def test_representation_rows_are_close_to_the_paper(representation, params, macs
 def test_component_ablation_costs_are_ordered():
     base = load_config("paper-r18")
     full = profile(base)["params_m"]
+    no_observer = profile(load_config("paper-r18", {"model.observer": False}))["params_m"]
     no_all = profile(load_config("paper-r18", {"model.observer": False, "model.forecaster": "linear",
                                                 "model.refiner": False}))["params_m"]
-    assert full == pytest.approx(70.6, rel=0.02)    # reference: full OccProphet-R18 70.6 M
-    assert no_all == pytest.approx(39.6, rel=0.03)  # reference: R18 w/o All 39.6 M
+    assert full == pytest.approx(70.6, rel=0.02)         # reference: full OccProphet-R18 70.6 M
+    assert no_observer == pytest.approx(56.8, rel=0.03)  # reference: R18 w/o Observer ~56.8 M
+    assert no_all == pytest.approx(39.6, rel=0.03)       # reference: R18 w/o All 39.6 M
+    assert no_all < no_observer < full
 
 
 def test_stage_shapes_at_paper_size():

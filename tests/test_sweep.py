@@ -28,7 +28,7 @@ SPACES = REPO / "tune_spaces"
 # one xdist group per Ray module: its tests share one cluster, on one worker (README)
 pytestmark = pytest.mark.xdist_group("ray-sweep")
 #: the component rows the real sweep below trains (the other two only differ in their sets)
-SWEPT = ("full", "no-observer", "no-all")
+SWEPT = ("full", "no-all")
 SHRINK = ["data.train_sequences=8", "data.val_sequences=2", "train.max_steps=2",
           "train.val_every=2", "train.log_every=2", "train.warmup_iters=1", "train.figures=false"]
 
@@ -204,10 +204,10 @@ def cluster():
 
 @pytest.fixture(scope="module")
 def components(cluster, tmp_path_factory):
-    """components.yaml shrunk to cpu-smoke, 3 of its 5 rows (the full model, one ablation, the
+    """components.yaml shrunk to cpu-smoke, 2 of its 5 rows (the full model and the
     reference-most ablation: every variant's config is composed above and trained in
-    test_model.py; each real trial here costs ~40 core-s of Ray start-up), 1 worker (1 CPU + 1
-    mock GPU) each: on 2 mock GPUs, two rounds of trials instead of three."""
+    test_model.py, their costs ordered in test_profiling.py; each real trial here costs ~40
+    core-s of Ray start-up), 1 worker (1 CPU + 1 mock GPU) each: on 2 mock GPUs, one round."""
     root = tmp_path_factory.mktemp("sweep")
     uri = f"sqlite:///{root / 'mlflow.db'}"
     plan = SweepPlan(spec=load_spec(SPACES / "components.yaml"), source=str(SPACES / "components.yaml"),
@@ -220,7 +220,7 @@ def components(cluster, tmp_path_factory):
 @pytest.mark.slow
 def test_component_sweep_logs_a_child_per_trial_under_one_parent_and_the_table(components):
     summary, uri, _ = components
-    assert summary["status"] == "FINISHED" and summary["errors"] == [] and summary["trials"] == 3
+    assert summary["status"] == "FINISHED" and summary["errors"] == [] and summary["trials"] == 2
     client = MlflowClient(uri)
     parent = client.get_run(summary["parent_run_id"])
     assert parent.info.status == "FINISHED" and parent.data.tags["occprophet.role"] == "sweep"
@@ -229,7 +229,7 @@ def test_component_sweep_logs_a_child_per_trial_under_one_parent_and_the_table(c
     children = client.search_runs([parent.info.experiment_id],
                                   f"tags.`{PARENT_TAG}` = '{parent.info.run_id}'")
     by_variant = {c.data.tags["occprophet.sweep_variant"]: c for c in children}
-    assert sorted(by_variant) == sorted(SWEPT) and len(children) == 3
+    assert sorted(by_variant) == sorted(SWEPT) and len(children) == 2
     for variant in SWEPT:
         sets = COMPONENT_VARIANTS[variant]
         child = by_variant[variant]
@@ -244,7 +244,7 @@ def test_component_sweep_logs_a_child_per_trial_under_one_parent_and_the_table(c
         # the spec asks 1 GPU per worker; --mock-gpu scheduled it as MOCK_GPU on this CPU box
         assert child.data.tags["occprophet.worker_resources"] == "1 CPU, 1 MOCK_GPU"
     params = {v: float(by_variant[v].data.params["complexity.params_m"]) for v in by_variant}
-    assert params["no-all"] < params["no-observer"] < params["full"]
+    assert params["no-all"] < params["full"]
     artifacts = {a.path for a in client.list_artifacts(parent.info.run_id, "table")}
     assert artifacts == {"table/table.md", "table/table.csv", "table/table.png"}
     rows = {r["variant"]: r for r in summary["table"]["rows"]}
