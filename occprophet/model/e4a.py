@@ -42,7 +42,8 @@ def padded_size(size: int, divisor: int) -> int:
 
 def _factorizable(up: nn.Sequential) -> bool:
     """``up`` is trilinear x2 (half-pixel) -> the plain 3x3x3 / stride 1 / padding 1 conv that
-    :func:`.factored.upsample_conv_factored` rewrites (every upsampled axis then has >= 2 positions)."""
+    :func:`.factored.upsample_conv_factored` rewrites (every upsampled axis then has >= 2
+    positions)."""
     upsample, (conv, *_) = up
     return (upsample.mode == "trilinear" and float(upsample.scale_factor) == 2.0
             and not upsample.align_corners and isinstance(conv, nn.Conv3d)
@@ -85,11 +86,11 @@ class E4A(nn.Module):
     input projection is not run over the all-zero padding beyond its receptive field (it is 0
     there: bias-free conv), and each decoder level upsamples and convolves TAF's two factors
     (plane + line) instead of their broadcast volume
-    (:func:`.factored.upsample_conv_factored`), and with an identity input projection the padded input is never built: the first down-sampling conv
-    runs only as far as its outputs read real voxels (:func:`_conv_of_zero_padded`); on large
-    volumes each decoder level's norm works on those factors, so the top level writes only the
-    kept (cropped; with ``forward(..., last=k)`` the last k frames') voxels
-    (:func:`upsample_block_factored`).  The function is the same, only float rounding differs.
+    (:func:`.factored.upsample_conv_factored`), and with an identity input projection the padded
+    input is never built: the first down-sampling conv runs only as far as its outputs read real
+    voxels (:func:`_conv_of_zero_padded`); on large volumes each decoder level's norm works on
+    those factors, so the top level writes only the kept (cropped; with ``forward(..., last=k)``
+    the last k frames') voxels (:func:`.factored.upsample_block_factored`).  The function is the same, only float rounding differs.
     Off,
     and always on the ``meta`` device (where ``profiling`` counts FLOPs), the literal
     formulation runs, so the counted MACs stay the architecture's (the figure the paper
