@@ -90,11 +90,10 @@ class E4A(nn.Module):
     input is never built: the first down-sampling conv runs only as far as its outputs read real
     voxels (:func:`_conv_of_zero_padded`); on large volumes each decoder level's norm works on
     those factors, so the top level writes only the kept (cropped; with ``forward(..., last=k)``
-    the last k frames') voxels (:func:`.factored.upsample_block_factored`).  The function is the same, only float rounding differs.
-    Off,
-    and always on the ``meta`` device (where ``profiling`` counts FLOPs), the literal
-    formulation runs, so the counted MACs stay the architecture's (the figure the paper
-    reports), not the smaller executed ones.
+    the last k frames') voxels (:func:`.factored.upsample_block_factored`).  The function is the
+    same, only float rounding differs.  Off, and always on the ``meta`` device (where
+    ``profiling`` counts FLOPs), the literal formulation runs, so the counted MACs stay the
+    architecture's (the figure the paper reports), not the smaller executed ones.
     """
 
     #: class default, so modules unpickled from older checkpoints get the fast path too
