@@ -1,5 +1,5 @@
 """Object storage end to end, against a real S3-compatible server (moto_server on loopback):
-training stored in a bucket and resumed, evaluation of a bucket checkpoint, a two-row sweep in a
+training stored in a bucket and resumed, evaluation of a bucket checkpoint, a sweep in a
 bucket, the team MLflow server with an S3 artifact store, the one-line errors for a missing
 bucket, missing credentials, an endpoint that does not answer and a server without boto3, and
 a run whose artifacts fail to log saying so in its summary.
@@ -238,23 +238,24 @@ def test_the_servers_artifacts_live_in_the_bucket(trained, server, tmp_path):
 
 # ----------------------------------------------------------------------------- a sweep
 
-def test_two_row_sweep_in_a_bucket(cluster, server, capsys):
+def test_sweep_in_a_bucket(cluster, server, capsys):
+    """One row (a trial's storage, checkpoints and the table are the same for every row; several
+    trials at once are covered on local storage in test_sweep.py, each costing ~40 core-s)."""
     capsys.readouterr()
     code = main(["sweep", str(REPO / "tune_spaces" / "components.yaml"), *TINY, "--only", "full",
-                 "no-all", "--set", "train.figures=false", "--cpus-per-worker", "1",
+                 "--set", "train.figures=false", "--cpus-per-worker", "1",
                  "--gpus-per-worker", "0", "--max-failures", "0", "--name", "s3-sweep",
                  "--storage", "s3://runs/sweeps", "--mlflow-uri", server, "--json"])
     out = capsys.readouterr().out
     assert code == 0, out[-3000:]
     summary = json.loads(out[out.index("\n{") + 1:])
-    assert summary["status"] == "FINISHED" and summary["trials"] == 2 and summary["errors"] == []
-    assert summary["untracked"] == []  # every trial's artifacts reached the bucket via the server
+    assert summary["status"] == "FINISHED" and summary["trials"] == 1 and summary["errors"] == []
+    assert summary["untracked"] == []  # the trial's artifacts reached the bucket via the server
     assert summary["storage"] == "s3://runs/sweeps/s3-sweep"
     assert "table s3://runs/sweeps/s3-sweep/table.md;" in out
     stored = _keys("runs", "sweeps/s3-sweep/")
     assert {"sweeps/s3-sweep/table.md", "sweeps/s3-sweep/table.csv"} <= set(stored)
-    for row in ("full", "no-all"):
-        assert f"sweeps/s3-sweep/train_runs/s3-sweep-{row}-s2/checkpoint_step=0000002/state.pt" in stored
+    assert "sweeps/s3-sweep/train_runs/s3-sweep-full-s2/checkpoint_step=0000002/state.pt" in stored
     parent = MlflowClient(server).get_run(summary["parent_run_id"])
     assert parent.data.tags["occprophet.storage"] == "s3://runs/sweeps/s3-sweep"
 

@@ -23,6 +23,8 @@ pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("ray-train")]
 OVERRIDES = {"data.train_sequences": 12, "data.val_sequences": 2, "train.max_steps": 6,
              "train.val_every": 2, "train.log_every": 2, "train.warmup_iters": 2}
 SCORE = "val/iou_f_pooled/gmo"
+#: the runs that only compare numbers with the reference (which draws them) draw no pictures
+NO_FIGURES = {**OVERRIDES, "train.figures": False}
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +100,7 @@ def _train_worker_pids(address: str):
 
 def test_killed_worker_restarts_from_checkpoint_and_matches(reference, store, cluster):
     root, uri = store
-    cfg = load_config("cpu-smoke", OVERRIDES)
+    cfg = load_config("cpu-smoke", NO_FIGURES)
     spec = RunSpec(name="killed", workers=2, storage=str(root / "ray"), tracking_uri=uri,
                    max_failures=2)
     outcome = {}
@@ -123,7 +125,7 @@ def test_incompatible_checkpoint_fails_once_without_restarts(reference, store):
     """A worker error no restart can cure (resuming weights of another architecture) ends the run
     on the first attempt, with the worker's own message, though max_failures allows restarts."""
     root, uri = store
-    cfg = load_config("cpu-smoke", {**OVERRIDES, "model.voxel_channels": 16})
+    cfg = load_config("cpu-smoke", {**NO_FIGURES, "model.voxel_channels": 16})
     spec = RunSpec(name="reference", workers=1, storage=str(root / "ray"), tracking_uri=uri,
                    max_failures=3)
     with pytest.raises(PermanentTrainingError, match=r"^training worker 0: CheckpointError: "
@@ -138,8 +140,8 @@ def test_stopped_run_resumes_with_same_name(reference, store, cluster, tmp_path)
     args = [sys.executable, "-m", "occprophet.cli", "train", "--preset", "cpu-smoke",
             "--workers", "2", "--name", "stopped", "--storage", str(root / "ray"),
             "--mlflow-uri", uri, "--address", cluster]
-    for key, value in OVERRIDES.items():
-        args += ["--set", f"{key}={value}"]
+    for key, value in NO_FIGURES.items():
+        args += ["--set", f"{key}={str(value).lower()}"]
     log = open(tmp_path / "first.log", "w")
     first = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     first_log = lambda: (tmp_path / "first.log").read_text()[-2000:]  # noqa: E731

@@ -125,7 +125,6 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None,
     from ray.train.torch import TorchTrainer
 
     from .failures import StopOnPermanentError
-    from .worker import train_loop_per_worker
 
     name = spec.name or default_run_name(cfg)
     storage = resolve_storage(spec.storage)
@@ -133,7 +132,7 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None,
     loop_config = {"cfg": cfg.model_dump(mode="json"),
                    "run": spec.model_copy(update={"name": name, "storage": storage}).model_dump()}
     return TorchTrainer(
-        train_loop_per_worker,
+        _train_loop_per_worker,
         train_loop_config=loop_config,
         scaling_config=ScalingConfig(num_workers=spec.workers,
                                      use_gpu=spec.gpus_per_worker > 0 and not spec.mock_gpu,
@@ -149,6 +148,15 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None,
             logging_config=LoggingConfig(log_level="INFO" if spec.verbose else "WARNING"),
             worker_runtime_env=worker_env() if runtime_env is None else runtime_env),
     )
+
+
+def _train_loop_per_worker(config: dict[str, Any]) -> None:
+    """What each worker runs: :func:`.worker.train_loop_per_worker`, imported there only.  The
+    driver and every sweep trial just build the trainer; importing the worker module (the model,
+    torchvision, torch._dynamo) cost each of them ~1.5-2.5 CPU-s of start-up."""
+    from .worker import train_loop_per_worker
+
+    train_loop_per_worker(config)
 
 
 def check_run(cfg: Config, spec: RunSpec) -> RunSpec:
