@@ -141,7 +141,7 @@ def test_stopped_run_resumes_with_same_name(reference, store, cluster, tmp_path)
             "--workers", "2", "--name", "stopped", "--storage", str(root / "ray"),
             "--mlflow-uri", uri, "--address", cluster]
     for key, value in NO_FIGURES.items():
-        args += ["--set", f"{key}={str(value).lower()}"]
+        args += ["--set", f"{key}={value}"]
     log = open(tmp_path / "first.log", "w")
     first = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
     first_log = lambda: (tmp_path / "first.log").read_text()[-2000:]  # noqa: E731
