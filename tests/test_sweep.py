@@ -3,6 +3,7 @@
 
 import csv
 import io
+import json
 import os
 import signal
 import subprocess
@@ -29,6 +30,8 @@ SPACES = REPO / "tune_spaces"
 pytestmark = pytest.mark.xdist_group("ray-sweep")
 #: the component rows the real sweep below trains (the other two only differ in their sets)
 SWEPT = ("full", "no-all")
+#: steps of each real component trial (see the ``components`` fixture)
+STEPS = 24
 SHRINK = ["data.train_sequences=8", "data.val_sequences=2", "train.max_steps=2",
           "train.val_every=2", "train.log_every=2", "train.warmup_iters=1", "train.figures=false"]
 
@@ -202,92 +205,37 @@ def cluster():
     os.environ.pop("RAY_API_SERVER_ADDRESS", None)
 
 
-@pytest.fixture(scope="module")
-def components(cluster, tmp_path_factory):
-    """components.yaml shrunk to cpu-smoke, 2 of its 5 rows (the full model and the
-    reference-most ablation: every variant's config is composed above and trained in
-    test_model.py, their costs ordered in test_profiling.py; each real trial here costs ~40
-    core-s of Ray start-up), 1 worker (1 CPU + 1 mock GPU) each: on 2 mock GPUs, one round."""
-    root = tmp_path_factory.mktemp("sweep")
-    uri = f"sqlite:///{root / 'mlflow.db'}"
-    plan = SweepPlan(spec=load_spec(SPACES / "components.yaml"), source=str(SPACES / "components.yaml"),
-                     preset="cpu-smoke", overrides=SHRINK, only=list(SWEPT))
-    settings = SweepSettings(storage=str(root / "sweeps"), tracking_uri=uri, workers=1,
-                             cpus_per_worker=1, mock_gpu=True, max_failures=0, system_metrics=False)
-    return run_sweep(plan, settings), uri, root
-
-
-@pytest.mark.slow
-def test_component_sweep_logs_a_child_per_trial_under_one_parent_and_the_table(components):
-    summary, uri, _ = components
-    assert summary["status"] == "FINISHED" and summary["errors"] == [] and summary["trials"] == 2
-    client = MlflowClient(uri)
-    parent = client.get_run(summary["parent_run_id"])
-    assert parent.info.status == "FINISHED" and parent.data.tags["occprophet.role"] == "sweep"
-    assert parent.data.tags["input"] == "cameras"  # the world-model setting would say "occupancy"
-    assert parent.data.params["sweep.name"] == "components"
-    children = client.search_runs([parent.info.experiment_id],
-                                  f"tags.`{PARENT_TAG}` = '{parent.info.run_id}'")
-    by_variant = {c.data.tags["occprophet.sweep_variant"]: c for c in children}
-    assert sorted(by_variant) == sorted(SWEPT) and len(children) == 2
-    for variant in SWEPT:
-        sets = COMPONENT_VARIANTS[variant]
-        child = by_variant[variant]
-        assert child.info.status == "FINISHED"
-        assert child.info.run_name == f"{summary['name']}-{variant}-s2"
-        expected = {"model.observer": "True", "model.forecaster": "conditional", "model.refiner": "True",
-                    **{k: str(v) for k, v in sets.items()}}
-        assert {k: child.data.params[k] for k in expected} == expected
-        assert child.data.params["train.max_steps"] == "2" and child.data.params["preset"] == "cpu-smoke"
-        assert "val/iou_f_pooled/gmo" in child.data.metrics and "val/iou_c/gmo" in child.data.metrics
-        assert float(child.data.params["complexity.params_m"]) > 0
-        # the spec asks 1 GPU per worker; --mock-gpu scheduled it as MOCK_GPU on this CPU box
-        assert child.data.tags["occprophet.worker_resources"] == "1 CPU, 1 MOCK_GPU"
-    params = {v: float(by_variant[v].data.params["complexity.params_m"]) for v in by_variant}
-    assert params["no-all"] < params["full"]
-    artifacts = {a.path for a in client.list_artifacts(parent.info.run_id, "table")}
-    assert artifacts == {"table/table.md", "table/table.csv", "table/table.png"}
-    rows = {r["variant"]: r for r in summary["table"]["rows"]}
-    assert rows["full"]["params_m"] == params["full"] and rows["full"]["delta"] == 0
-    assert rows["no-all"]["delta"] == pytest.approx(rows["no-all"]["~IoU_f"][0] - rows["full"]["~IoU_f"][0])
-    assert Path(summary["files"]["plot"]).stat().st_size > 10_000
-
-
-@pytest.mark.slow
-def test_report_rebuilds_the_table_from_mlflow_alone(components, tmp_path, capsys):
-    summary, uri, _ = components
-    capsys.readouterr()
-    assert main(["report", "--sweep-run", summary["parent_run_id"], "--mlflow-uri", uri,
-                 "--out", str(tmp_path)]) == 0, capsys.readouterr().err
-    logged = MlflowClient(uri).download_artifacts(summary["parent_run_id"], "table/table.csv",
-                                                  str(tmp_path / "dl"))
-    assert (tmp_path / "table.csv").read_text() == Path(logged).read_text()
-    assert "| w/o All | 1/1 |" in capsys.readouterr().out
-
-
 def _children(uri, parent_run_id):
     client = MlflowClient(uri)
     parent = client.get_run(parent_run_id)
     return client.search_runs([parent.info.experiment_id], f"tags.`{PARENT_TAG}` = '{parent_run_id}'")
 
 
-@pytest.mark.slow
-def test_interrupted_sweep_resumes_without_rerunning_finished_trials(cluster, tmp_path, capsys):
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+@pytest.fixture(scope="module")
+def components(cluster, tmp_path_factory):
+    """components.yaml shrunk to cpu-smoke, 2 of its 5 rows (the full model and the
+    reference-most ablation: every variant's config is composed above and trained in
+    test_model.py, their costs ordered in test_profiling.py), 1 worker (1 CPU + 1 mock GPU)
+    each, one trial at a time, through the CLI: Ctrl-C once one trial has finished and the other
+    is training, then the same command with ``--resume``.  The interrupted sweep and the finished
+    table are one sweep, so the module pays for 3 trial starts, not 5 (each ~40 core-s of Ray
+    start-up).  Returns what both halves left for the tests below."""
+    root = tmp_path_factory.mktemp("sweep")
+    uri = f"sqlite:///{root / 'mlflow.db'}"
     args = [sys.executable, "-m", "occprophet.cli", "sweep", str(SPACES / "components.yaml"),
-            "--preset", "cpu-smoke", "--only", "full", "no-all", "--address", cluster,
-            "--storage", str(tmp_path / "sweeps"), "--mlflow-uri", uri, "--workers", "1",
-            "--cpus-per-worker", "1", "--gpus-per-worker", "0", "--max-concurrent", "1",
+            "--preset", "cpu-smoke", "--only", *SWEPT, "--address", cluster,
+            "--storage", str(root / "sweeps"), "--mlflow-uri", uri, "--workers", "1",
+            "--cpus-per-worker", "1", "--mock-gpu", "--max-concurrent", "1",
             "--max-failures", "0", *sum((["--set", s] for s in SHRINK if "max_steps" not in s
                                           and "val_every" not in s), []),
             # long enough that the second trial is still training when Ctrl-C lands (at 4 steps
             # the small w/o All trial finished between being seen running and the SIGINT); one
             # validation, at the end: nothing here needs the ones in between
-            "--set", "train.val_every=24", "--max-steps", "24"]
+            "--set", "train.val_every=24", "--max-steps", str(STEPS)]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     MlflowClient(uri).search_experiments()  # create the store now: polling must not race its migration
-    with open(tmp_path / "first.log", "w") as log:
-        first = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, cwd=tmp_path, env=env)
+    with open(root / "first.log", "w") as log:
+        first = subprocess.Popen(args, stdout=log, stderr=subprocess.STDOUT, cwd=root, env=env)
 
         def one_done_one_running() -> str | None:
             """The parent run's id once one child run has finished and the other has started."""
@@ -302,29 +250,91 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(cluster, tm
 
         parent_id = wait_for("the sweep to have one trial finished and the other running",
                              one_done_one_running, died=exited(first, "the sweep driver"),
-                             log=lambda: (tmp_path / "first.log").read_text()[-3000:], poll_s=0.5)
+                             log=lambda: (root / "first.log").read_text()[-3000:], poll_s=0.5)
         first.send_signal(signal.SIGINT)  # Ctrl-C on the sweep driver
-        assert first.wait(timeout=PATIENCE_S) == 130, (tmp_path / "first.log").read_text()[-3000:]
-    kids = {k.data.tags["occprophet.sweep_variant"]: k for k in _children(uri, parent_id)}
-    done = next(v for v, k in kids.items() if k.info.status == "FINISHED")
-    cut = next(v for v in kids if v != done)
-    assert kids[cut].info.status == "KILLED" and MlflowClient(uri).get_run(parent_id).info.status == "KILLED"
-    done_dir = next((tmp_path / "sweeps").glob(f"*/train_runs/*-{done}-s2"))
+        first_rc = first.wait(timeout=PATIENCE_S)
+    interrupted = {k.data.tags["occprophet.sweep_variant"]: k for k in _children(uri, parent_id)}
+    done = next(v for v, k in interrupted.items() if k.info.status == "FINISHED")
+    done_dir = next((root / "sweeps").glob(f"*/train_runs/*-{done}-s2"))
     before = sorted(p.name for p in done_dir.glob("checkpoint_step=*"))
-
-    again = subprocess.run(args + ["--resume"], capture_output=True, text=True, cwd=tmp_path,
-                           env=env, timeout=PATIENCE_S)
+    again = subprocess.run(args + ["--resume", "--json"], capture_output=True, text=True,
+                           cwd=root, env=env, timeout=PATIENCE_S)
     assert again.returncode == 0, again.stdout[-2000:] + again.stderr[-3000:]
+    summary = json.loads(again.stdout[again.stdout.index("\n{") + 1:])
+    return {"uri": uri, "args": args, "root": root, "parent_id": parent_id, "first_rc": first_rc,
+            "first_log": (root / "first.log").read_text()[-3000:], "interrupted": interrupted,
+            "done": done, "done_dir": done_dir, "before": before, "resumed": again.stdout,
+            "summary": summary}
+
+
+@pytest.mark.slow
+def test_interrupted_sweep_resumes_without_rerunning_finished_trials(components, capsys):
+    assert components["first_rc"] == 130, components["first_log"]
+    uri, parent_id, done = components["uri"], components["parent_id"], components["done"]
+    kids = components["interrupted"]
+    cut = next(v for v in kids if v != done)
+    assert kids[cut].info.status == "KILLED"
+    assert components["summary"]["parent_run_id"] == parent_id  # the same parent run, resumed
     kids = {k.data.tags["occprophet.sweep_variant"]: k for k in _children(uri, parent_id)}
     assert len(_children(uri, parent_id)) == 2  # no duplicate child runs
     assert kids[done].data.tags[STARTS_TAG] == "1"  # the finished trial was not re-run
-    assert sorted(p.name for p in done_dir.glob("checkpoint_step=*")) == before
+    done_dir = components["done_dir"]
+    assert sorted(p.name for p in done_dir.glob("checkpoint_step=*")) == components["before"]
     assert kids[cut].info.status == "FINISHED" and int(kids[cut].data.tags[STARTS_TAG]) >= 2
     assert MlflowClient(uri).get_run(parent_id).info.status == "FINISHED"
-    assert f"| {'OccProphet' if done == 'full' else 'w/o All'} | 1/1 |" in again.stdout
+    assert f"| {'OccProphet' if done == 'full' else 'w/o All'} | 1/1 |" in components["resumed"]
     # without --resume the same command refuses to start over the existing sweep (in process)
     capsys.readouterr()
-    assert main(args[3:]) == 2 and "pass --resume" in capsys.readouterr().err
+    assert main(components["args"][3:]) == 2 and "pass --resume" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_component_sweep_logs_a_child_per_trial_under_one_parent_and_the_table(components):
+    summary, uri = components["summary"], components["uri"]
+    assert summary["status"] == "FINISHED" and summary["errors"] == [] and summary["trials"] == 2
+    client = MlflowClient(uri)
+    parent = client.get_run(summary["parent_run_id"])
+    assert parent.info.status == "FINISHED" and parent.data.tags["occprophet.role"] == "sweep"
+    assert parent.data.tags["input"] == "cameras"  # the world-model setting would say "occupancy"
+    assert parent.data.params["sweep.name"] == "components"
+    children = _children(uri, parent.info.run_id)
+    by_variant = {c.data.tags["occprophet.sweep_variant"]: c for c in children}
+    assert sorted(by_variant) == sorted(SWEPT) and len(children) == 2
+    for variant in SWEPT:
+        sets = COMPONENT_VARIANTS[variant]
+        child = by_variant[variant]
+        assert child.info.status == "FINISHED"
+        assert child.info.run_name == f"{summary['name']}-{variant}-s2"
+        expected = {"model.observer": "True", "model.forecaster": "conditional", "model.refiner": "True",
+                    **{k: str(v) for k, v in sets.items()}}
+        assert {k: child.data.params[k] for k in expected} == expected
+        assert child.data.params["train.max_steps"] == str(STEPS)
+        assert child.data.params["preset"] == "cpu-smoke"
+        assert "val/iou_f_pooled/gmo" in child.data.metrics and "val/iou_c/gmo" in child.data.metrics
+        assert float(child.data.params["complexity.params_m"]) > 0
+        # the spec asks 1 GPU per worker; --mock-gpu scheduled it as MOCK_GPU on this CPU box
+        assert child.data.tags["occprophet.worker_resources"] == "1 CPU, 1 MOCK_GPU"
+    params = {v: float(by_variant[v].data.params["complexity.params_m"]) for v in by_variant}
+    assert params["no-all"] < params["full"]
+    artifacts = {a.path for a in client.list_artifacts(parent.info.run_id, "table")}
+    assert artifacts == {"table/table.md", "table/table.csv", "table/table.png"}
+    # the table the sweep published, rebuilt from its MLflow runs (the CLI's JSON leaves it out)
+    rows = {r["variant"]: r for r in build_table(uri, summary["parent_run_id"])["rows"]}
+    assert rows["full"]["params_m"] == params["full"] and rows["full"]["delta"] == 0
+    assert rows["no-all"]["delta"] == pytest.approx(rows["no-all"]["~IoU_f"][0] - rows["full"]["~IoU_f"][0])
+    assert Path(summary["files"]["plot"]).stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_report_rebuilds_the_table_from_mlflow_alone(components, tmp_path, capsys):
+    summary, uri = components["summary"], components["uri"]
+    capsys.readouterr()
+    assert main(["report", "--sweep-run", summary["parent_run_id"], "--mlflow-uri", uri,
+                 "--out", str(tmp_path)]) == 0, capsys.readouterr().err
+    logged = MlflowClient(uri).download_artifacts(summary["parent_run_id"], "table/table.csv",
+                                                  str(tmp_path / "dl"))
+    assert (tmp_path / "table.csv").read_text() == Path(logged).read_text()
+    assert "| w/o All | 1/1 |" in capsys.readouterr().out
 
 
 @pytest.mark.slow

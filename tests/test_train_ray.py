@@ -1,11 +1,11 @@
 """Training through the real Ray Train TorchTrainer (2 CPU workers, gloo DDP) into a real MLflow
-sqlite store: tracking contents, worker-kill fault tolerance, resume of a stopped run."""
+sqlite store: tracking contents, worker-kill fault tolerance and resume of a stopped run (one
+run through both), a permanent error that no restart cures."""
 
 import os
 import signal
 import subprocess
 import sys
-import threading
 from pathlib import Path
 
 import pytest
@@ -13,6 +13,7 @@ import ray
 from mlflow import MlflowClient
 
 from occprophet.config import load_config
+from occprophet.tracking import STARTS_TAG
 from occprophet.train.failures import PermanentTrainingError
 from occprophet.train.driver import RunSpec, run_training, start_local_ray, worker_env
 from waiting import PATIENCE_S, exited, wait_for
@@ -98,29 +99,6 @@ def _train_worker_pids(address: str):
     return [a.pid for a in actors]
 
 
-def test_killed_worker_restarts_from_checkpoint_and_matches(reference, store, cluster):
-    root, uri = store
-    cfg = load_config("cpu-smoke", NO_FIGURES)
-    spec = RunSpec(name="killed", workers=2, storage=str(root / "ray"), tracking_uri=uri,
-                   max_failures=2)
-    outcome = {}
-    thread = threading.Thread(target=lambda: outcome.update(run_training(cfg, spec)))
-    thread.start()
-    wait_for("the run's checkpoint of step 2 to be registered",
-             lambda: _registered(root / "ray" / "killed", 2),
-             died=lambda: None if thread.is_alive() else f"the run ended first: {outcome}")
-    pids = _train_worker_pids(cluster)
-    assert pids
-    os.kill(pids[-1], signal.SIGKILL)
-    thread.join(timeout=PATIENCE_S)
-    assert outcome["error"] is None and outcome["steps"] == 6
-    for key in (SCORE, "val/loss"):
-        assert outcome["metrics"][key] == pytest.approx(reference["metrics"][key], rel=1e-5), key
-    run = MlflowClient(uri).get_run(outcome["mlflow_run_id"])
-    assert int(run.data.tags["occprophet.starts"]) >= 2  # the same MLflow run, re-opened
-    assert int(run.data.tags["occprophet.resumed_from_step"]) >= 2  # from the checkpoint
-
-
 def test_incompatible_checkpoint_fails_once_without_restarts(reference, store):
     """A worker error no restart can cure (resuming weights of another architecture) ends the run
     on the first attempt, with the worker's own message, though max_failures allows restarts."""
@@ -135,11 +113,24 @@ def test_incompatible_checkpoint_fails_once_without_restarts(reference, store):
     assert "checkpoint_step=0000006" in log  # the reference run's checkpoints are untouched
 
 
-def test_stopped_run_resumes_with_same_name(reference, store, cluster, tmp_path):
+def _run_named(uri: str, name: str):
+    client = MlflowClient(uri)
+    experiment = client.get_experiment_by_name("occprophet")
+    return [] if experiment is None else client.search_runs(
+        [experiment.experiment_id], filter_string=f"tags.`occprophet.run_name` = '{name}'")
+
+
+def test_killed_worker_restarts_then_the_stopped_run_resumes_with_same_name(reference, store,
+                                                                            cluster, tmp_path):
+    """One CLI run through both recoveries (each fit costs ~40 core-s of Ray start-up, so they
+    share one): a training worker SIGKILLed after the checkpoint of step 2 makes Ray Train
+    restart the group from that checkpoint (the same MLflow run re-opened); Ctrl-C on the driver
+    then stops it, and the same command resumes it.  The final scores equal the uninterrupted
+    reference's."""
     root, uri = store
     args = [sys.executable, "-m", "occprophet.cli", "train", "--preset", "cpu-smoke",
             "--workers", "2", "--name", "stopped", "--storage", str(root / "ray"),
-            "--mlflow-uri", uri, "--address", cluster]
+            "--mlflow-uri", uri, "--address", cluster, "--max-failures", "2"]
     for key, value in NO_FIGURES.items():
         args += ["--set", f"{key}={value}"]
     log = open(tmp_path / "first.log", "w")
@@ -148,19 +139,28 @@ def test_stopped_run_resumes_with_same_name(reference, store, cluster, tmp_path)
     wait_for("the run's checkpoint of step 2 to be registered",
              lambda: _registered(root / "ray" / "stopped", 2), died=exited(first, "the driver"),
              log=first_log)
+    pids = _train_worker_pids(cluster)
+    assert pids
+    os.kill(pids[-1], signal.SIGKILL)
+    wait_for("the restarted worker group to re-open the MLflow run",
+             lambda: any(int(r.data.tags.get(STARTS_TAG, "1")) >= 2
+                         for r in _run_named(uri, "stopped")),
+             died=exited(first, "the driver"), log=first_log, poll_s=1)
     os.killpg(first.pid, signal.SIGINT)  # Ctrl-C on the driver
     first.wait(timeout=PATIENCE_S)
     wait_for("the stopped run's training workers to exit", lambda: not _train_worker_pids(cluster),
              log=first_log, poll_s=1)
     second = subprocess.run(args, capture_output=True, text=True, timeout=PATIENCE_S)
     assert second.returncode == 0, second.stderr[-3000:]
-    run = MlflowClient(uri).search_runs(
-        [MlflowClient(uri).get_experiment_by_name("occprophet").experiment_id],
-        filter_string="tags.`occprophet.run_name` = 'stopped'")
-    assert len(run) == 1  # one MLflow run across the stop and the resume
-    assert int(run[0].data.tags["occprophet.resumed_from_step"]) >= 2
+    assert "stopped: 6 steps" in second.stdout, second.stdout[-2000:]
+    run = _run_named(uri, "stopped")
+    assert len(run) == 1  # one MLflow run across the kill, the stop and the resume
+    tags = run[0].data.tags
+    assert int(tags[STARTS_TAG]) >= 3  # opened by the run, its restart and its resume
+    assert int(tags["occprophet.resumed_from_step"]) >= 2  # from a checkpoint
     final = run[0].data.metrics
-    assert final[SCORE] == pytest.approx(reference["metrics"][SCORE], rel=1e-5)
+    for key in (SCORE, "val/loss"):
+        assert final[key] == pytest.approx(reference["metrics"][key], rel=1e-5), key
 
 
 def _evaluate(capsys, *args):
