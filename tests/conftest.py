@@ -21,6 +21,12 @@ def pytest_configure(config):
 
     if "PYTEST_XDIST_WORKER" not in os.environ:
         os.environ["OCCPROPHET_CACHE_DIR"] = tempfile.mkdtemp(prefix="occprophet-test-cache-")
+        # the `ray start` clusters of the tests start no idle workers either (the embedded
+        # ones get this from start_local_ray): on a 2-core CI box every such process is CPU
+        # taken from the tests
+        from occprophet.train.driver import NO_IDLE_WORKERS
+        for key, value in NO_IDLE_WORKERS.items():
+            os.environ.setdefault(key, value)
 
 
 def pytest_collection_modifyitems(items):
