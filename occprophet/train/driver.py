@@ -32,23 +32,22 @@ RAY_ENV_DEFAULTS = {"RAY_TRAIN_ENABLE_V2_MIGRATION_WARNINGS": "0", "RAY_USAGE_ST
                     # attempt can take longer than that, and every retry would die the same way
                     "RAY_TRAIN_WORKER_GROUP_START_TIMEOUT_S": "600"}
 
-#: and for a single-node Ray this process starts: no node of it is ever drained, so Ray Train's
-#: preemption watcher (one more actor per run, polling for node drains) has nothing to watch.
-#: Ray starts its workers at nice 15, right beside a dedicated node's raylet but starved on a
-#: shared machine: with two busy processes beside it, a sweep's second trial waited 10+ min for
-#: its worker actors (each getting ~4 % of a core) to finish importing.  On our own single-node
-#: Ray the workers run at the priority of the command that started them.
-#: No warm idle workers either (``NO_IDLE_WORKERS``).
-EMBEDDED_RAY_ENV_DEFAULTS = {**RAY_ENV_DEFAULTS, "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0",
-                             "RAY_worker_niceness": "0"}
-
 #: Ray starts one idle worker per CPU for the first driver, and more ahead of queued work: each
 #: a Python process importing Ray, then ~1 CPU-s a minute while it idles, that may never run
 #: anything (a run's actors, controller and workers, start processes of their own); on a
 #: laptop, one per core.  Measured on a 2-core node: a one-worker run 2.2-2.6 CPU-s cheaper
 #: without them, and not slower.
 NO_IDLE_WORKERS = {"RAY_prestart_worker_first_driver": "0", "RAY_enable_worker_prestart": "0"}
-EMBEDDED_RAY_ENV_DEFAULTS.update(NO_IDLE_WORKERS)
+
+#: and for a single-node Ray this process starts: no node of it is ever drained, so Ray Train's
+#: preemption watcher (one more actor per run, polling for node drains) has nothing to watch.
+#: Ray starts its workers at nice 15, right beside a dedicated node's raylet but starved on a
+#: shared machine: with two busy processes beside it, a sweep's second trial waited 10+ min for
+#: its worker actors (each getting ~4 % of a core) to finish importing.  On our own single-node
+#: Ray the workers run at the priority of the command that started them.  And no warm idle
+#: workers (``NO_IDLE_WORKERS``).
+EMBEDDED_RAY_ENV_DEFAULTS = {**RAY_ENV_DEFAULTS, "RAY_TRAIN_ENABLE_PREEMPTION_WATCHER": "0",
+                             "RAY_worker_niceness": "0", **NO_IDLE_WORKERS}
 
 
 def default_run_name(cfg: Config) -> str:
