@@ -13,7 +13,8 @@ import ray
 from mlflow import MlflowClient
 
 from occprophet.config import load_config
-from occprophet.tracking import STARTS_TAG
+from occprophet.tracking import STARTS_TAG, find_runs
+from occprophet.tracking.runs import run_name_filter
 from occprophet.train.failures import PermanentTrainingError
 from occprophet.train.driver import RunSpec, run_training, start_local_ray, worker_env
 from waiting import PATIENCE_S, exited, wait_for
@@ -114,10 +115,7 @@ def test_incompatible_checkpoint_fails_once_without_restarts(reference, store):
 
 
 def _run_named(uri: str, name: str):
-    client = MlflowClient(uri)
-    experiment = client.get_experiment_by_name("occprophet")
-    return [] if experiment is None else client.search_runs(
-        [experiment.experiment_id], filter_string=f"tags.`occprophet.run_name` = '{name}'")
+    return find_runs(uri, filter_string=run_name_filter(name))
 
 
 def test_killed_worker_restarts_then_the_stopped_run_resumes_with_same_name(reference, store,
