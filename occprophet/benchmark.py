@@ -108,6 +108,12 @@ def measure_once(part: str, phase: str, preset: str, overrides: list[str], devic
         torch.set_num_threads(threads)
     dev = torch.device(device)
     module, loss_fn, cfg, _ = _build(part, preset, overrides, dev, seed)
+    if dev.type == "cuda":
+        try:  # TF32 and cuDNN search as training sets them (a --compare-ref checkout may predate it)
+            from occprophet.train.model_setup import apply_device_settings
+            apply_device_settings(cfg.train)
+        except ImportError:
+            pass
     rss_built = _rss_mb()
 
     if phase == "forward":
@@ -124,12 +130,17 @@ def measure_once(part: str, phase: str, preset: str, overrides: list[str], devic
         optimizer = torch.optim.AdamW(params, lr=cfg.train.lr, weight_decay=cfg.train.weight_decay,
                                       fused=True)
 
+        # fp16 trains through a GradScaler (its unscale and inf check are part of the step)
+        scaler = torch.amp.GradScaler(dev.type, enabled=cfg.train.precision == "fp16")
+
         def step() -> None:
             optimizer.zero_grad(set_to_none=True)
-            loss_fn().backward()
+            scaler.scale(loss_fn()).backward()
             if part == "model":
+                scaler.unscale_(optimizer)
                 torch.nn.utils.clip_grad_norm_(params, cfg.train.grad_clip)
-            optimizer.step()
+            scaler.step(optimizer)
+            scaler.update()
 
     def sync() -> None:
         if dev.type == "cuda":

@@ -58,6 +58,7 @@ def cmd_profile(args: argparse.Namespace) -> int:
 def _cmd_benchmark(args: argparse.Namespace, cfg) -> int:
     """``profile --measure --part ...``: subprocess-per-measurement timings, two variants."""
     from .benchmark import format_table, run_benchmark
+    from .profiling import default_device
 
     if sum(map(bool, (args.compare_ref, args.compare_set, args.compare_env))) > 1:
         raise SystemExit("--compare-ref, --compare-set and --compare-env are exclusive")
@@ -66,7 +67,7 @@ def _cmd_benchmark(args: argparse.Namespace, cfg) -> int:
         raise SystemExit(f"--compare-env takes NAME=VALUE, got {bad[0]!r}")
     for override in args.compare_set:          # fail here, not in the tenth subprocess
         load_config(args.preset, args.overrides + [override])
-    device = args.device or "cpu"
+    device = args.device or default_device()
     phases = (["forward"] if args.forward_only else ["train"] if args.train_only
               else ["forward", "train"])
     threads = args.threads or __import__("torch").get_num_threads()

@@ -57,8 +57,19 @@ def given_run_fields(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def run_spec(args: argparse.Namespace) -> RunSpec:
-    """The RunSpec of a ``train`` / ``demo`` command line: the given flags, defaults elsewhere."""
-    return RunSpec(**given_run_fields(args))
+    """The RunSpec of a ``train`` / ``demo`` command line: the given flags, defaults elsewhere;
+    ValueError in one line naming the flag for a value it refuses."""
+    from pydantic import ValidationError
+
+    try:
+        return RunSpec(**given_run_fields(args))
+    except ValidationError as err:
+        problems = []
+        for item in err.errors():
+            where = ", ".join(_flag(str(part)) for part in item["loc"])
+            message = item["msg"].removeprefix("Value error, ")
+            problems.append(f"{where}: {message}" if where else message)
+        raise ValueError("; ".join(problems)) from None
 
 
 def add_sweep_run_flags(p: argparse.ArgumentParser) -> None:

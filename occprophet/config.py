@@ -277,6 +277,11 @@ class TrainConfig(_Strict):
     # their inputs and are recomputed in the backward pass -- less peak memory for ~1 extra
     # forward of them.  true = every stage, false / [] = off (default)
     activation_checkpointing: bool | list[CheckpointStage] = False
+    # CUDA only: fp32 matmuls and convolutions in TF32 on Ampere and later (10-bit mantissa
+    # products, fp32 sums: the usual training setting; the lift geometry takes no matmul, so
+    # it stays exact) and cuDNN's per-shape algorithm search (every run's shapes are fixed)
+    tf32: bool = True
+    cudnn_benchmark: bool = True
     seed: int = 2
     # loop behaviour
     log_every: int = Field(10, ge=1)  # steps between progress lines / metric reports

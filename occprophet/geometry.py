@@ -8,14 +8,70 @@ Conventions (see ``data/batch.py``):
   ``[lower + i * size, lower + (i + 1) * size)`` per axis, so its centre is ``lower + (i + 0.5) * size``.
 - Everything is in metres and radians, and every function uses only static-shape ops so that
   the profiler can run it on the ``meta`` device.
+- Exact by construction on every device and under any precision setting: the functions the
+  model calls compute in fp32 with autocast off (:func:`fp32_geometry`), multiply the small
+  matrices elementwise (:func:`small_matmul`, :func:`transform_points`: never a TF32 or bf16
+  matmul kernel) and invert them in closed form (:func:`inverse_3x3`), and nothing in them
+  builds a tensor from Python data or reads a value back, so on a GPU they never wait on the
+  host.  Under bf16 autocast a matmul-based frustum moved points by up to 0.41 m at paper size
+  (pixel u ~ 799 stored to 4 px), half a feature voxel.
 """
 
 from __future__ import annotations
 
+import contextlib
+import functools
 from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
+
+_HALF = (torch.float16, torch.bfloat16)
+#: the device types torch.autocast knows (``meta`` is not one: nothing to turn off there)
+_AUTOCAST_DEVICES = ("cpu", "cuda", "xpu", "hpu", "mps")
+
+
+def fp32_geometry(fn):
+    """Run ``fn`` with autocast off on the device of its first tensor argument, its fp16 /
+    bf16 tensor arguments in fp32 (fp32 and fp64 ones as they are)."""
+
+    @functools.wraps(fn)
+    def exact(*args, **kwargs):
+        first = next(a for a in args if isinstance(a, torch.Tensor))
+        args = [a.float() if isinstance(a, torch.Tensor) and a.dtype in _HALF else a
+                for a in args]
+        off = (torch.autocast(first.device.type, enabled=False)
+               if first.device.type in _AUTOCAST_DEVICES else contextlib.nullcontext())
+        with off:
+            return fn(*args, **kwargs)
+
+    return exact
+
+
+def small_matmul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a @ b`` for small matrices (..., n, k) x (..., k, m) as elementwise products and one
+    sum: plain fp32 arithmetic on every device (a matmul kernel may run TF32 or reduced
+    precision under the process's settings)."""
+    return (a.unsqueeze(-1) * b.unsqueeze(-3)).sum(-2)
+
+
+def transform_points(matrix: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """``matrix @ p`` for every point: matrix (..., 3, 3) broadcast against points (..., 3),
+    as three multiply-adds (no matmul kernel, no 3x3-per-point intermediate)."""
+    return (matrix[..., 0] * points[..., 0:1] + matrix[..., 1] * points[..., 1:2]
+            + matrix[..., 2] * points[..., 2:3])
+
+
+def inverse_3x3(m: torch.Tensor) -> torch.Tensor:
+    """Inverse of (..., 3, 3) matrices from the adjugate: exact to fp32 rounding for the
+    well-conditioned camera matrices it serves, with no LU and no error check (``linalg.inv``
+    reads its error flag back to the host: a GPU sync)."""
+    (a, b, c), (d, e, f), (g, h, i) = (m[..., r, :].unbind(-1) for r in range(3))
+    cofactors = torch.stack([e * i - f * h, c * h - b * i, b * f - c * e,
+                             f * g - d * i, a * i - c * g, c * d - a * f,
+                             d * h - e * g, b * g - a * h, a * e - b * d], dim=-1)
+    det = a * cofactors[..., 0] + b * cofactors[..., 3] + c * cofactors[..., 6]
+    return (cofactors / det[..., None]).unflatten(-1, (3, 3))
 
 
 def pose_vector(matrix: torch.Tensor) -> torch.Tensor:
@@ -42,6 +98,7 @@ def pose_channels(ego_motion: torch.Tensor, n_past: int) -> torch.Tensor:
     return torch.cat([first, motions_into_frames], dim=1)  # (B, n_past, 6)
 
 
+@fp32_geometry
 def past_to_present(ego_motion: torch.Tensor, n_past: int) -> torch.Tensor:
     """Chain the frame-to-frame motions: (B, S, 4, 4) -> (B, n_past, 4, 4), frame k -> present.
 
@@ -52,7 +109,7 @@ def past_to_present(ego_motion: torch.Tensor, n_past: int) -> torch.Tensor:
     accumulated = identity.expand(ego_motion.shape[0], 4, 4)  # (B, 4, 4)
     to_present = [accumulated]
     for k in range(n_past - 2, -1, -1):
-        accumulated = accumulated @ ego_motion[:, k]
+        accumulated = small_matmul(accumulated, ego_motion[:, k])
         to_present.append(accumulated)
     return torch.stack(to_present[::-1], dim=1)  # (B, n_past, 4, 4)
 
@@ -60,12 +117,13 @@ def past_to_present(ego_motion: torch.Tensor, n_past: int) -> torch.Tensor:
 def rigid_inverse(matrix: torch.Tensor) -> torch.Tensor:
     """Inverse of rigid 4x4 transforms (..., 4, 4): [R^T | -R^T t] (exact, and meta-friendly)."""
     rot_t = matrix[..., :3, :3].transpose(-1, -2)
-    translation = -(rot_t @ matrix[..., :3, 3:])  # (..., 3, 1)
-    bottom = torch.zeros_like(matrix[..., 3:, :])  # (..., 1, 4)
-    bottom[..., 0, 3] = 1.0
+    translation = -small_matmul(rot_t, matrix[..., :3, 3:])  # (..., 3, 1)
+    bottom = torch.cat([torch.zeros_like(matrix[..., 3:, :3]),
+                        torch.ones_like(matrix[..., 3:, 3:])], dim=-1)  # (..., 1, 4)
     return torch.cat([torch.cat([rot_t, translation], dim=-1), bottom], dim=-2)
 
 
+@fp32_geometry
 def frustum_points(
     intrinsics: torch.Tensor,
     cam_to_ego: torch.Tensor,
@@ -85,6 +143,7 @@ def frustum_points(
     augmented ones and is affine (last row [0, 0, 1]), so ``inv(img_aug)`` brings (u, v, 1) back
     to the original image, where the camera ray is ``inv(K) [u, v, 1]``. The three 3x3 steps are
     folded into one matrix per camera, which keeps the (..., D, h, w, 3) tensor the only big one.
+    fp32 under any autocast (:func:`fp32_geometry`).
     """
     height, width = image_size
     feat_h, feat_w = feat_size
@@ -95,9 +154,10 @@ def frustum_points(
     pixels = torch.stack([grid_u, grid_v, torch.ones_like(grid_u)], dim=-1)  # (h, w, 3)
 
     rotation, translation = cam_to_ego[..., :3, :3], cam_to_ego[..., :3, 3]
-    pixel_to_ray = rotation @ torch.linalg.inv(intrinsics.to(dtype)) @ torch.linalg.inv(img_aug.to(dtype))
-    rays = torch.einsum("btnij,hwj->btnhwi", pixel_to_ray, pixels)  # (B, T, N, h, w, 3), ego axes, depth 1
-    depths = depth_values.to(dtype=dtype, device=device).reshape(-1, 1, 1, 1)  # (D, 1, 1, 1)
+    pixel_to_ray = small_matmul(small_matmul(rotation, inverse_3x3(intrinsics.to(dtype))),
+                                inverse_3x3(img_aug.to(dtype)))  # (B, T, N, 3, 3)
+    rays = transform_points(pixel_to_ray[:, :, :, None, None], pixels)  # (B, T, N, h, w, 3), ego axes, depth 1
+    depths = depth_values.to(dtype).reshape(-1, 1, 1, 1)  # (D, 1, 1, 1)
     points = rays[:, :, :, None] * depths  # (B, T, N, D, h, w, 3)
     return points + translation[:, :, :, None, None, None, :]
 
@@ -114,6 +174,7 @@ def voxel_centres(
     return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1)
 
 
+@fp32_geometry
 def warp_to_present(
     voxels: torch.Tensor,
     transforms: torch.Tensor,
@@ -142,18 +203,17 @@ def warp_to_present(
     grid_shape = (size_x, size_y, size_z)
     centres = voxel_centres(grid_lower, voxel_size, grid_shape, voxels.device, voxels.dtype)  # (X,Y,Z,3)
 
-    present_to_frame = rigid_inverse(transforms.to(voxels.dtype))  # (B, T, 4, 4)
+    present_to_frame = rigid_inverse(transforms)  # (B, T, 4, 4)
     rot, translation = present_to_frame[..., :3, :3], present_to_frame[..., :3, 3]
-    in_frame = torch.einsum("btij,xyzj->btxyzi", rot, centres)
+    in_frame = transform_points(rot[:, :, None, None, None], centres)
     in_frame = in_frame + translation[:, :, None, None, None, :]  # (B, T, X, Y, Z, 3) metres
 
-    # metres -> grid_sample's [-1, 1] with align_corners=False (voxel edges at -1 and 1)
-    lower = torch.tensor(grid_lower, device=voxels.device, dtype=voxels.dtype)
-    extent = torch.tensor(
-        [s * n for s, n in zip(voxel_size, grid_shape)], device=voxels.device, dtype=voxels.dtype)
-    normalised = 2.0 * (in_frame - lower) / extent - 1.0  # (B, T, X, Y, Z, 3) as (x, y, z)
-    # grid_sample reads the last grid coordinate as the first spatial dim: pass (z, y, x)
-    sample_grid = normalised.flip(-1).reshape(batch * frames, size_x, size_y, size_z, 3)
+    # metres -> grid_sample's [-1, 1] with align_corners=False (voxel edges at -1 and 1), per
+    # axis with Python scalars; grid_sample reads the last grid coordinate as the first
+    # spatial dim, so the axes go in as (z, y, x)
+    sample_grid = torch.stack(
+        [2.0 * (in_frame[..., axis] - grid_lower[axis]) / (voxel_size[axis] * grid_shape[axis]) - 1.0
+         for axis in (2, 1, 0)], dim=-1).reshape(batch * frames, size_x, size_y, size_z, 3)
 
     warped = F.grid_sample(
         voxels.reshape(batch * frames, channels, size_x, size_y, size_z),  # (B*T, C, X, Y, Z)

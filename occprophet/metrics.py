@@ -246,24 +246,19 @@ class OccupancyMetric:
         metric.load_state_dict(state)
         return metric
 
-    def reduce_(self, group: Any = None) -> OccupancyMetric:
-        """all_reduce SUM of the counts over ``group`` when torch.distributed is initialised.
+    def reduce_(self) -> OccupancyMetric:
+        """all_reduce SUM of the counts over all ranks when torch.distributed is initialised.
 
         A no-op otherwise.  Collective: every rank must call it, once, after its last update
-        (calling it twice multiplies the counts by the world size).  Under NCCL the counts go
-        through the current CUDA device; they are stored back on the CPU.  Returns self.
+        (calling it twice multiplies the counts by the world size).  The counts stay on the CPU
+        (:mod:`occprophet.collectives` routes them through a device the backend serves).
+        Returns self.
         """
-        import torch.distributed as dist
+        from .collectives import all_reduce_sum_
 
-        if not (dist.is_available() and dist.is_initialized()):
-            return self
-        device = torch.device("cpu")
-        if dist.get_backend(group) == "nccl":
-            device = torch.device("cuda", torch.cuda.current_device())
         packed = torch.cat([self.confusion.reshape(-1),
-                            torch.tensor([self.samples], dtype=torch.int64)]).to(device)
-        dist.all_reduce(packed, op=dist.ReduceOp.SUM, group=group)
-        packed = packed.cpu()
+                            torch.tensor([self.samples], dtype=torch.int64)])
+        all_reduce_sum_(packed)
         self.confusion = packed[:-1].reshape(self.confusion.shape).clone()
         self.samples = int(packed[-1])
         return self

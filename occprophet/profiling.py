@@ -29,7 +29,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from .config import Config
 from .data.batch import random_batch
 from .model import build_model
-from .train.model_setup import build_training_model
+from .train.model_setup import apply_device_settings, build_training_model
 from .train.optim import build_optimizer
 
 #: component -> module-path fragments that belong to it (first match wins, in this order)
@@ -188,6 +188,11 @@ def _sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def default_device() -> str:
+    """Where a measurement runs when none is named: the GPU when there is one."""
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
 def peak_memory_mb(device: torch.device) -> float:
     """CUDA: max allocated; CPU: the process's peak RSS (Linux reports KiB)."""
     if device.type == "cuda":
@@ -202,7 +207,9 @@ def measure(cfg: Config, device: str | None = None, iters: int = 3, warmup: int 
     On CUDA the peak is ``max_memory_allocated`` per phase; on CPU it is the process's peak RSS
     (a lifetime high-water mark, so the train-step figure includes the forward one).
     """
-    dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    dev = torch.device(device or default_device())
+    if dev.type == "cuda":
+        apply_device_settings(cfg.train)  # TF32 and cuDNN search as training runs them
     torch.manual_seed(cfg.train.seed)
     model, criterion = build_training_model(cfg)
     model.to(dev)
@@ -239,13 +246,17 @@ def measure(cfg: Config, device: str | None = None, iters: int = 3, warmup: int 
     if train_step:
         model.train()
         optimizer = build_optimizer(model, cfg.train)
+        # fp16 trains through a GradScaler (its unscale and inf check are part of the step)
+        scaler = torch.amp.GradScaler(dev.type, enabled=cfg.train.precision == "fp16")
 
         def step() -> None:
             optimizer.zero_grad(set_to_none=True)
             losses = criterion(model(batch), batch)
-            losses["loss"].backward()
+            scaler.scale(losses["loss"]).backward()
+            scaler.unscale_(optimizer)
             torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.train.grad_clip)
-            optimizer.step()
+            scaler.step(optimizer)
+            scaler.update()
 
         timed(step, "train_step")
     return out

@@ -85,12 +85,12 @@ class Scores:
 
     def reduce_(self) -> Scores:
         """Sum the counts and losses over all ranks (collective; a no-op without a process group)."""
-        import torch.distributed as dist
+        from .collectives import all_reduce_sum_
 
         for metric in self.metrics.values():
             metric.reduce_()
-        if self.loss_sums is not None and dist.is_available() and dist.is_initialized():
-            dist.all_reduce(self.loss_sums)
+        if self.loss_sums is not None:
+            all_reduce_sum_(self.loss_sums)
         return self
 
     def mean_losses(self) -> dict[str, float]:

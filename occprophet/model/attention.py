@@ -135,8 +135,9 @@ class WindowAttention2d(nn.Module):
         bias = bias.view(n, n, -1).permute(2, 0, 1).to(like.dtype)[None]     # (1, heads, N, N)
         if hp == h and wp == wd:
             return bias                                                       # broadcasts over B'nW
-        valid = torch.zeros(1, hp, wp, 1, dtype=torch.bool, device=like.device)
-        valid[:, :h, :wd] = True
+        rows = torch.arange(hp, device=like.device) < h                      # (Hp,)
+        cols = torch.arange(wp, device=like.device) < wd                     # (Wp,)
+        valid = (rows[:, None] & cols[None, :])[None, :, :, None]            # (1, Hp, Wp, 1)
         valid = _partition(valid, w)[..., 0]                                  # (nW, N)
         pad = torch.zeros(valid.shape, dtype=like.dtype, device=like.device)
         pad = pad.masked_fill(~valid, float("-inf"))[:, None, None, :]        # (nW, 1, 1, N)

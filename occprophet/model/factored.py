@@ -94,6 +94,12 @@ def upsample_conv_factored(conv: nn.Conv3d, plane: torch.Tensor,
     return _BorderClassSum.apply(*_factored_conv(conv, plane, line))  # (N, Co, X', Y', Z')
 
 
+def _border_class_taps(w: torch.Tensor, dim: int) -> torch.Tensor:
+    """A 3-tap kernel axis ``dim`` summed over the taps that exist in each border class
+    (first voxel: taps 1-2, interior: 0-2, last: 0-1), stacked in front: (3, ...)."""
+    return torch.stack([w.narrow(dim, 1, 2).sum(dim), w.sum(dim), w.narrow(dim, 0, 2).sum(dim)])
+
+
 def _factored_conv(conv: nn.Conv3d, plane: torch.Tensor,
                    line: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The two factors of ``conv(trilinear_x2(plane + line))`` (:func:`upsample_conv_factored`):
@@ -105,15 +111,13 @@ def _factored_conv(conv: nn.Conv3d, plane: torch.Tensor,
     line = F.interpolate(line, scale_factor=2, mode="linear", align_corners=False)
     n = plane.shape[0]
 
-    # which of the 3 taps exist, per border class (first / interior / last): (taps, classes)
-    taps = torch.tensor([[0, 1, 1], [1, 1, 1], [1, 1, 0]], dtype=w.dtype, device=w.device).T
-
     # 2-D part: one conv with the 3 z-border kernels stacked on the output channels
-    plane_kernels = torch.einsum("oixyz,zc->coixy", w, taps).reshape(3 * co, *w.shape[1:4])
+    plane_kernels = _border_class_taps(w, 4).reshape(3 * co, *w.shape[1:4])  # (3 Co, E, 3, 3)
     plane_out = F.conv2d(plane, plane_kernels, padding=1).unflatten(1, (3, co))  # (N,3,Co,X',Y')
 
     # 1-D part: one conv with the 3x3 (x, y)-border kernels stacked on the output channels
-    line_kernels = torch.einsum("oixyz,xa,yb->aboiz", w, taps, taps).reshape(9 * co, w.shape[1], 3)
+    by_x = _border_class_taps(w, 2)                                    # (3, Co, E, 3, 3)
+    line_kernels = _border_class_taps(by_x, 3).transpose(0, 1).reshape(9 * co, w.shape[1], 3)
     line_out = F.conv1d(line, line_kernels, padding=1).view(n, 3, 3, co, -1)  # (N,3,3,Co,Z')
     return plane_out, line_out
 

@@ -128,8 +128,8 @@ class DepthNet(nn.Module):
 def voxel_pool(
     points: torch.Tensor,
     feats: torch.Tensor,
-    grid_lower: Sequence[float],
-    voxel_size: Sequence[float],
+    grid_lower: Sequence[float] | torch.Tensor,
+    voxel_size: Sequence[float] | torch.Tensor,
     grid_shape: Sequence[int],
 ) -> torch.Tensor:
     """Sum point features into voxels: points (M, P, 3), feats (M, P, C) -> (M, C, X, Y, Z).
@@ -140,21 +140,22 @@ def voxel_pool(
     the ``meta`` device: out-of-grid points are sent to one extra dump row of a flat
     (M*X*Y*Z + 1, C) buffer that is dropped at the end. The int64 index is built one of the M
     grids at a time, so it never exceeds P entries. Gradient: each point gets its voxel's gradient.
+    ``grid_lower`` / ``voxel_size`` as tensors on the points' device (a module's buffers) cost
+    no host-to-device copy; as Python sequences they are copied on every call.
     """
     num_grids, num_points, channels = feats.shape
     size_x, size_y, size_z = (int(n) for n in grid_shape)
     voxels_per_grid = size_x * size_y * size_z
     dump_row = num_grids * voxels_per_grid
-    lower = torch.tensor(grid_lower, dtype=points.dtype, device=points.device)
-    size = torch.tensor(voxel_size, dtype=points.dtype, device=points.device)
-    upper_index = torch.tensor([size_x, size_y, size_z], device=points.device)
-    strides = torch.tensor([size_y * size_z, size_z, 1], device=points.device)
+    lower = torch.as_tensor(grid_lower, dtype=points.dtype, device=points.device)
+    size = torch.as_tensor(voxel_size, dtype=points.dtype, device=points.device)
 
     flat = feats.new_zeros(dump_row + 1, channels)  # (M*X*Y*Z + 1, C)
     for grid in range(num_grids):
         index = torch.floor((points[grid] - lower) / size).long()  # (P, 3)
-        inside = ((index >= 0) & (index < upper_index)).all(dim=-1)  # (P,)
-        flat_index = (index * strides).sum(dim=-1) + grid * voxels_per_grid  # (P,)
+        ix, iy, iz = index.unbind(-1)                               # (P,) each
+        inside = ((index >= 0).all(dim=-1) & (ix < size_x) & (iy < size_y) & (iz < size_z))
+        flat_index = (ix * (size_y * size_z) + iy * size_z + iz) + grid * voxels_per_grid  # (P,)
         flat_index = torch.where(inside, flat_index, torch.full_like(flat_index, dump_row))
         flat.index_add_(0, flat_index, feats[grid])
     grids = flat[:dump_row].reshape(num_grids, size_x, size_y, size_z, channels)
@@ -191,6 +192,9 @@ class LiftSplat(nn.Module):
         self.feat_size = tuple(-(-n // out_stride) for n in self.image_size)  # ceil, as the encoder
         self.grid_lower = tuple(float(v) for v in grid_lower)
         self.voxel_size = tuple(float(v) for v in voxel_size)
+        # the pooling's constants on the model's device (no host copy per forward)
+        self.register_buffer("grid_lower_m", torch.tensor(self.grid_lower), persistent=False)
+        self.register_buffer("voxel_size_m", torch.tensor(self.voxel_size), persistent=False)
         self.grid_shape = tuple(int(n) for n in grid_shape)
         self.out_stride = out_stride
         self.out_channels = context_channels
@@ -219,12 +223,14 @@ class LiftSplat(nn.Module):
     def _splat(self, depth: torch.Tensor, context: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
         """One frame: depth (N, D, h, w) x context (N, h, w, Cc) summed into (1, Cc, X, Y, Z).
 
-        The (N, D, h, w, Cc) outer product is the largest tensor of the lift (~240 MB per frame
-        at paper size); it is built one frame at a time and, with checkpointing, not kept for
-        the backward pass (``index_add_``'s backward would keep it)."""
-        frustum_feats = depth[..., None] * context[:, None]  # (N, D, h, w, Cc)
+        The (N, D, h, w, Cc) outer product is the largest tensor of the lift; it is built one
+        frame at a time and, with checkpointing, not kept for the backward pass
+        (``index_add_``'s backward would keep it).  In fp32 under any autocast, as CUDA's
+        autocast makes it anyway (its softmax is fp32): the sum pools thousands of points into
+        one voxel, which bf16 sums would round."""
+        frustum_feats = depth.float()[..., None] * context.float()[:, None]  # (N, D, h, w, Cc)
         return voxel_pool(points, frustum_feats.reshape(1, -1, self.out_channels),
-                          self.grid_lower, self.voxel_size, self.grid_shape)
+                          self.grid_lower_m, self.voxel_size_m, self.grid_shape)
 
     def forward(
         self, feats: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor, img_aug: torch.Tensor,

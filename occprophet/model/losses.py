@@ -23,9 +23,8 @@ from ..data.batch import IGNORE_LABEL
 def class_weights(num_classes: int, class_weight: float = 5.0,
                   device: torch.device | str | None = None) -> torch.Tensor:
     """[1, w, w, ...]: free space weight 1, every occupied class ``class_weight``."""
-    weight = torch.full((num_classes,), float(class_weight), device=device)
-    weight[0] = 1.0
-    return weight
+    return torch.cat([torch.ones(1, device=device),
+                      torch.full((num_classes - 1,), float(class_weight), device=device)])
 
 
 def _slot_ce_sum(logits: torch.Tensor, target: torch.Tensor, weight: torch.Tensor,

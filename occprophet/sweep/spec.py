@@ -28,7 +28,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from ..config import Config, ConfigError, load_config, parse_override
 from ..metric_keys import SCORE_METRIC
-from ..train.run_spec import RunSpec
+from ..train.run_spec import RunSpec, check_gpus_per_worker
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
@@ -74,6 +74,11 @@ class Resources(_Strict):
     # trials fit N CPUs (Tune needs some request: it also reserves driver_memory_mb)
     driver_cpus: float = Field(0, ge=0)
     driver_memory_mb: int = Field(256, ge=1)
+
+    @model_validator(mode="after")
+    def _usable_gpus(self) -> Resources:
+        check_gpus_per_worker(self.workers, self.gpus_per_worker)
+        return self
 
 
 class Variant(_Strict):

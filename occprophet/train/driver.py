@@ -130,7 +130,7 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None,
     ``runtime_env``: the workers' (default: :func:`worker_env` computed here, on the driver).
     """
     from ray.train import CheckpointConfig, FailureConfig, LoggingConfig, RunConfig, ScalingConfig
-    from ray.train.torch import TorchTrainer
+    from ray.train.torch import TorchConfig, TorchTrainer
 
     from .failures import StopOnPermanentError
 
@@ -139,11 +139,12 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None,
     # the tracking URI travels in the spec only: the workers use exactly the driver's store
     loop_config = {"cfg": cfg.model_dump(mode="json"),
                    "run": spec.model_copy(update={"name": name, "storage": storage}).model_dump()}
+    use_gpu = spec.gpus_per_worker > 0 and not spec.mock_gpu
     return TorchTrainer(
         _train_loop_per_worker,
         train_loop_config=loop_config,
-        scaling_config=ScalingConfig(num_workers=spec.workers,
-                                     use_gpu=spec.gpus_per_worker > 0 and not spec.mock_gpu,
+        torch_config=TorchConfig(backend=process_group_backend(use_gpu)),
+        scaling_config=ScalingConfig(num_workers=spec.workers, use_gpu=use_gpu,
                                      resources_per_worker=worker_resources(spec),
                                      placement_strategy=spec.placement_strategy),
         run_config=RunConfig(
@@ -156,6 +157,16 @@ def build_trainer(cfg: Config, spec: RunSpec, callbacks: list | None = None,
             logging_config=LoggingConfig(log_level="INFO" if spec.verbose else "WARNING"),
             worker_runtime_env=worker_env() if runtime_env is None else runtime_env),
     )
+
+
+def process_group_backend(use_gpu: bool) -> str:
+    """The ``torch.distributed`` backend of a run: gloo on CPUs; on GPUs NCCL for CUDA tensors
+    *and* gloo for CPU ones (Ray's default there is plain ``nccl``, on which any collective of a
+    CPU tensor raises; ``occprophet.collectives`` would route it through the GPU, this makes
+    the CPU path exist at all)."""
+    from ..collectives import CPU_BACKEND, GPU_BACKEND
+
+    return GPU_BACKEND if use_gpu else CPU_BACKEND
 
 
 def _train_loop_per_worker(config: dict[str, Any]) -> None:

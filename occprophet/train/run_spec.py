@@ -7,9 +7,10 @@ its Ray tags) and ships it in the loop config; each worker validates it once
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from ..tracking.runs import DEFAULT_EXPERIMENT
 
@@ -17,6 +18,25 @@ from ..tracking.runs import DEFAULT_EXPERIMENT
 RUN_ID_KEY = "mlflow_run_id"
 #: and why its tracking degraded, once it has (the driver's summary says so)
 TRACKING_ERROR_KEY = "mlflow_tracking_error"
+
+
+def check_gpus_per_worker(workers: int, gpus_per_worker: float) -> None:
+    """ValueError (one line, naming the field and why) for a GPU request no run can use.
+
+    A worker is one DDP rank on one GPU: more than one GPU per worker leaves the others idle,
+    and NCCL refuses two ranks of one process group on the same GPU, so a fraction works for a
+    one-worker run only (several one-worker sweep trials sharing a GPU).
+    """
+    if gpus_per_worker > 1:
+        raise ValueError(
+            f"gpus_per_worker={gpus_per_worker:g}: a worker trains on one GPU (one DDP rank "
+            f"each), the other {math.ceil(gpus_per_worker) - 1:d} would sit idle; ask for "
+            f"workers={workers * math.ceil(gpus_per_worker)} with gpus_per_worker=1")
+    if 0 < gpus_per_worker < 1 and workers > 1:
+        raise ValueError(
+            f"gpus_per_worker={gpus_per_worker:g} with workers={workers}: NCCL refuses two ranks "
+            "of one run on the same GPU; use gpus_per_worker=1 (a fraction is for a one-worker "
+            "run, e.g. sweep trials sharing a GPU)")
 
 
 class RunSpec(BaseModel):
@@ -49,6 +69,11 @@ class RunSpec(BaseModel):
     tags: dict[str, str] = Field(default_factory=dict)  # extra MLflow tags of the run
     verbose: bool = Field(False, description="also show Ray Train's INFO logs (a line per "
                           "reported result)")
+
+    @model_validator(mode="after")
+    def _usable_gpus(self) -> RunSpec:
+        check_gpus_per_worker(self.workers, self.gpus_per_worker)
+        return self
 
 
 #: the fields that say what one run asks Ray for (a sweep spec's ``resources`` gives them too)

@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.distributed as dist
 
+from ..collectives import all_gather_object, broadcast_, rank_and_world_size
 from ..config import Config
 from ..data import build_dataset, collate
 from ..data.batch import to_device
@@ -45,27 +45,31 @@ class LoopState:
     history: list[dict[str, float]] = field(default_factory=list)  # validation results
 
 
-def _rng_state() -> dict[str, Any]:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
-            "python": random.getstate()}
+def rng_state(device: torch.device) -> dict[str, Any]:
+    """Every random generator a training process draws from: torch's CPU generator, the
+    accelerator's generator of ``device`` (dropout on a GPU draws from it, not from the CPU's),
+    NumPy's and Python's."""
+    state = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
+             "python": random.getstate()}
+    if device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
 
 
-def _set_rng_state(state: dict[str, Any]) -> None:
+def set_rng_state(state: dict[str, Any], device: torch.device) -> None:
+    """Put back what :func:`rng_state` saved.  A checkpoint of a CPU run resumed on a GPU has
+    no CUDA state: that generator keeps its seed (the run continues, its dropout stream is new)."""
     torch.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])
+    if device.type == "cuda" and "cuda" in state:
+        torch.cuda.set_rng_state(state["cuda"], device)
 
 
 def schedule_steps(t, samples_per_rank: int) -> tuple[int, int, int]:
     """(steps per epoch, total steps, steps between validations) of a run."""
     steps_per_epoch = samples_per_rank // t.batch_size
     return steps_per_epoch, t.max_steps or t.epochs * steps_per_epoch, t.val_every or steps_per_epoch
-
-
-def _world() -> tuple[int, int]:
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
 
 
 class TrainRunner:
@@ -79,7 +83,7 @@ class TrainRunner:
     def __init__(self, cfg: Config, device: torch.device | str = "cpu", wrap=None) -> None:
         self.cfg = cfg
         self.device = torch.device(device)
-        self.rank, self.world_size = _world()
+        self.rank, self.world_size = rank_and_world_size()
         t = cfg.train
         # identical initial weights on every rank, different dropout/augmentation streams
         torch.manual_seed(t.seed)
@@ -160,8 +164,11 @@ class TrainRunner:
         if self.state.step % self.steps_per_epoch == 0:
             self.state.epoch = self.state.step // self.steps_per_epoch
             self._epoch_iter = None
-        stats = {k: float(v.detach()) for k, v in losses.items()}
-        stats["grad_norm"] = float(grad_norm)
+        # one device-to-host read a step for everything logged (each float() would wait alone)
+        read = torch.stack([v.detach().float() for v in losses.values()] + [grad_norm.float()])
+        *values, norm = read.tolist()
+        stats = dict(zip(losses, values))
+        stats["grad_norm"] = norm
         stats["lr"] = self.optimizer.param_groups[-1]["lr"]
         if class_weight is not None:
             stats["class_weight"] = class_weight
@@ -176,7 +183,7 @@ class TrainRunner:
             # score the weights the checkpoint holds: rank 0's BatchNorm statistics on every
             # rank (without SyncBN each rank's running stats drift apart between forwards)
             for buffer in self.model.buffers():
-                dist.broadcast(buffer, src=0)
+                broadcast_(buffer, src=0)
         limit = min(len(self.val_set), self.cfg.train.val_limit or len(self.val_set))
         sampler = ShardedEpochSampler(limit, self.rank, self.world_size, shuffle=False)
         class_weight = class_weight_at(self.state.step, self.total_steps, self.cfg.loss)
@@ -193,10 +200,7 @@ class TrainRunner:
     # --------------------------------------------------------------------------- checkpoints
 
     def state_dict(self) -> dict[str, Any]:
-        rng = [_rng_state()]
-        if self.world_size > 1:
-            rng = [None] * self.world_size
-            dist.all_gather_object(rng, _rng_state())
+        rng = all_gather_object(rng_state(self.device))
         return {
             "format": CHECKPOINT_FORMAT,
             "model": self.model.state_dict(),
@@ -246,7 +250,7 @@ class TrainRunner:
         self.state = LoopState(**state["loop"])
         rng = state["rng"]
         if len(rng) == self.world_size:
-            _set_rng_state(rng[self.rank])
+            set_rng_state(rng[self.rank], self.device)
         # else: the worker count changed; weights and schedule continue, dropout streams restart
         self._epoch_iter = None
         return meta

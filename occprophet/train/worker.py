@@ -21,6 +21,7 @@ from ..config import Config
 from ..profiling import peak_memory_mb
 from ..tracking import RunTracker
 from ..metric_keys import BEST_SCORE, BEST_STEP, GMO_KEYS, SCORE_METRIC, TRAIN, VAL, VAL_LOSS
+from .model_setup import apply_device_settings
 from .resources import format_resources
 from .run_spec import RUN_ID_KEY, TRACKING_ERROR_KEY, RunSpec
 from .steps import Stopwatch, TrainRunner
@@ -61,6 +62,7 @@ class WorkerLoop:
         context = ray.train.get_context()
         self.rank, self.world_size = context.get_world_rank(), context.get_world_size()
         self.device = ray.train.torch.get_device()
+        apply_device_settings(self.cfg.train)
         self.runner = TrainRunner(
             self.cfg, self.device,
             wrap=lambda m: ray.train.torch.prepare_model(
