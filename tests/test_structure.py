@@ -2,6 +2,7 @@
 through imports inside functions; modules and classes small enough to read."""
 
 import ast
+import sys
 from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "occprophet"
@@ -118,3 +119,47 @@ def test_checking_a_sweep_spec_does_not_load_torch():
     done = subprocess.run([sys.executable, "-c", probe], cwd=PACKAGE.parent, capture_output=True,
                           text=True, timeout=120)
     assert done.stdout.strip() == "[]", done.stderr[-2000:]
+
+
+def torch_distributed_users() -> dict[str, list[int]]:
+    """module -> the lines where it imports or names ``torch.distributed`` (a collective or the
+    group's shape), anywhere in the module."""
+    users: dict[str, list[int]] = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        lines = []
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and not node.level:
+                names = [node.module or ""] + [f"{node.module}.{a.name}" for a in node.names]
+            elif isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name):
+                names = [f"{node.value.id}.{node.attr}"]
+            else:
+                continue
+            if any(n == "torch.distributed" or n.startswith("torch.distributed.") for n in names):
+                lines.append(node.lineno)
+        if lines:
+            users[_module_name(path)] = lines
+    return users
+
+
+def test_every_collective_goes_through_the_collectives_module():
+    """A collective elsewhere could hand NCCL a CPU tensor, which no gloo test would notice."""
+    users = torch_distributed_users()
+    assert set(users) == {"occprophet.collectives"}, (
+        f"torch.distributed used outside occprophet/collectives.py: "
+        f"{ {m: l for m, l in users.items() if m != 'occprophet.collectives'} }")
+
+
+def test_the_distributed_scan_sees_every_spelling(tmp_path, monkeypatch):
+    """The scan above is only as good as what it recognises: each spelling is found."""
+    package = tmp_path / "occprophet"
+    package.mkdir()
+    spellings = ["import torch.distributed as dist\n", "from torch.distributed import all_reduce\n",
+                 "import torch\ndef f(t):\n    torch.distributed.all_reduce(t)\n",
+                 "def f():\n    from torch.distributed import nn\n"]
+    for i, text in enumerate(spellings):
+        (package / f"m{i}.py").write_text(text)
+    (package / "clean.py").write_text("import torch\nx = torch.ones(1)\n")
+    monkeypatch.setattr(sys.modules[__name__], "PACKAGE", package)
+    assert set(torch_distributed_users()) == {f"occprophet.m{i}" for i in range(len(spellings))}

@@ -26,9 +26,10 @@ def _border_slices(size: int, keep: int | None = None) -> tuple[slice, slice, sl
 def _border_classes(size: int, like: torch.Tensor) -> torch.Tensor:
     """(size, 3) indicator: which border class (first / interior / last) each position of an
     axis (size >= 2) is in, in ``like``'s dtype and device."""
-    classes = torch.ones(size, dtype=torch.long, device=like.device)
-    classes[0], classes[-1] = 0, 2
-    return F.one_hot(classes, 3).to(like.dtype)
+    position = torch.arange(size, device=like.device)
+    first, last = position == 0, position == size - 1
+    # comparisons, not one_hot: one_hot checks its input's range on the host (a GPU sync)
+    return torch.stack([first, ~(first | last), last], dim=-1).to(like.dtype)
 
 
 class _BorderClassSum(torch.autograd.Function):
