@@ -100,3 +100,52 @@ def test_ray_job_submit_runs_a_sweep(head, tmp_path):
     children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parents[0].info.run_id]
     assert len(parents) == 1 and parents[0].info.status == "FINISHED" and len(children) == 1
     assert parents[0].data.tags["occprophet.storage"].startswith(str(tmp_path / "sweeps"))
+
+
+def test_the_doctor_as_a_ray_job_passes_and_names_a_failing_step(head, tmp_path):
+    """`ray job submit -- occprophet doctor --quick`: the real training path on the cluster
+    (run, resume, evaluate, MLflow), one table, exit 0; then the same with a training config
+    no worker can run: that row FAILs with the worker's one-line reason, what needs it is
+    skipped, exit 1."""
+    address, env = head
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    submit = [RAY, "job", "submit", "--address", address, "--working-dir", str(REPO), "--",
+              sys.executable, "jobs/doctor.py", "--quick", "--mlflow-uri", uri,
+              "--storage", str(tmp_path / "doctor")]
+    done = _submit(submit, env)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
+    table, rows = _doctor_table(done.stdout)
+    for check in ("ray cluster", "mlflow store", "train (Ray Train)", "mlflow run",
+                  "resume from checkpoint", "evaluate checkpoint", "generators in checkpoints",
+                  "data path"):
+        assert rows[check][0] == "pass", table
+    assert "all checks passed" in table and "FAIL" not in table
+    assert "relative gap 0.0e+00" in rows["resume from checkpoint"][1]  # CPU kernels: exact
+    client = MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name("occprophet-doctor").experiment_id])
+    assert sorted(r.info.status for r in runs) == ["FINISHED", "FINISHED"]
+    assert {r.data.tags.get("occprophet.resumed_from_step") for r in runs} == {None, "2"}
+
+    failing = _submit(submit[:-4] + ["--set", "train.batch_size=1000", "--mlflow-uri", uri,
+                                     "--storage", str(tmp_path / "doctor-failing")], env)
+    assert failing.returncode != 0
+    table, rows = _doctor_table(failing.stdout)
+    status, reason = rows["train (Ray Train)"]
+    assert status == "FAIL" and "fewer than 1000 per worker" in reason, table
+    assert "\n" not in reason
+    assert rows["resume from checkpoint"][0] == rows["evaluate checkpoint"][0] == "skip"
+    assert rows["ray cluster"][0] == rows["mlflow store"][0] == "pass"
+    assert "FAILED: train (Ray Train)" in table
+
+
+def _doctor_table(stdout: str) -> tuple[str, dict[str, tuple[str, str]]]:
+    """The doctor's table in a job's output and its rows: check -> (status, detail)."""
+    import re
+
+    table = stdout[stdout.index("check "):]
+    rows = {}
+    for line in table.splitlines()[2:]:
+        match = re.match(r"^(.+?)\s+(pass|FAIL|warn|skip|info)\s+[\d.]+\s+(.*)$", line)
+        if match:
+            rows[match.group(1)] = (match.group(2), match.group(3))
+    return table, rows

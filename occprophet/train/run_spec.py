@@ -64,6 +64,9 @@ class RunSpec(BaseModel):
                                 "an embedded local Ray)")
     max_failures: int = Field(3, ge=0, description="worker restarts from checkpoint")
     parent_run_id: str | None = None  # MLflow parent (sweeps)
+    # a checkpoint (directory or URI) a new run starts from; its own latest checkpoint, once it
+    # has one (a restart, a resume), wins
+    resume_from: str | None = None
     log_profile: bool = True
     system_metrics: bool = True  # MLflow system metrics (CPU, memory, GPU with pynvml)
     tags: dict[str, str] = Field(default_factory=dict)  # extra MLflow tags of the run

@@ -78,6 +78,11 @@ class WorkerLoop:
             with checkpoint.as_directory() as directory:
                 self.runner.restore(directory)
             self.resumed_from = self.runner.state.step
+        elif self.spec.resume_from:
+            from ..storage import local_copy
+            with local_copy(self.spec.resume_from) as directory:
+                self.runner.restore(directory)
+            self.resumed_from = self.runner.state.step
         if self.rank == 0:
             self._start_tracking()
         try:
