@@ -48,7 +48,7 @@ COPY --chown=ray:users README.md ./
 COPY --chown=ray:users occprophet ./occprophet
 COPY --chown=ray:users jobs ./jobs
 COPY --chown=ray:users tune_spaces ./tune_spaces
-RUN pip install --no-cache-dir -c /home/ray/constraints.txt ".[server]" \
+RUN pip install --no-cache-dir -c /home/ray/constraints.txt ".[server,gpu]" \
  && rm -rf build occprophet.egg-info
 
 CMD ["occprophet", "presets"]

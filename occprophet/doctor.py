@@ -39,11 +39,12 @@ from typing import Any
 PAPER_FPS, PAPER_MEMORY_GB = 4.5, 24.0
 #: the MLflow experiment the doctor's runs are recorded in
 DOCTOR_EXPERIMENT = "occprophet-doctor"
-#: the training run: 4 steps, a validation and a checkpoint every 2; the resume starts at step 2
+#: the training run: 4 steps, a validation and a checkpoint every 2; the resume starts at step 2.
+#: Every stage recomputed in the backward pass: on two GPUs that is SyncBN under recompute
 STEPS, VAL_EVERY = 4, 2
 TRAIN_OVERRIDES = [f"train.max_steps={STEPS}", f"train.val_every={VAL_EVERY}", "train.val_limit=2",
                    f"train.log_every={VAL_EVERY}", "train.figures=false", "train.keep_checkpoints=2",
-                   "train.warmup_iters=1"]
+                   "train.warmup_iters=1", "train.activation_checkpointing=true"]
 #: how close the resumed run's final validation loss must come to the uninterrupted run's
 #: (relative): exact on CPU kernels; a GPU's atomic sums (index_add_) differ in the last bits
 RESUME_TOLERANCE = 1e-3
