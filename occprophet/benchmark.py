@@ -4,7 +4,7 @@ variants interleaved in one run, every measurement in a fresh subprocess.
     occprophet profile --measure --part voxel-branch --preset paper-nuscenes --repeat 3 \\
         --compare-ref ce62ef8
     occprophet profile --measure --part model --preset cpu-demo --repeat 5 \\
-        --compare-set train.activation_checkpointing=true
+        --compare-set train.recompute=true
 
 Parts: ``voxel-branch`` is one forecasting branch (Observer -> Forecaster -> Refiner, the
 occupancy one) on a random F_motion (B, T, lift_channels + 6, X', Y', Z'), loss = a fixed linear

@@ -16,6 +16,7 @@ import sys
 import yaml
 
 from .cli_data import add_data_verb
+from .cli_doctor import add_doctor_verb
 from .cli_help import EPILOG, MLFLOW_URI_HELP, PRODUCT, VerbParser, add_config_args, add_verb, log
 from .cli_run import add_run_flags, add_sweep_run_flags, given_run_fields, run_spec, sweep_settings
 from .config import ConfigError, list_presets, load_config, preset_description
@@ -245,19 +246,6 @@ def _download_best_checkpoint(args: argparse.Namespace) -> str:
     return download_artifact_dir(args.run_id, "best_checkpoint", resolve_tracking_uri(args.mlflow_uri))
 
 
-def cmd_doctor(args: argparse.Namespace) -> int:
-    from .doctor import DoctorOptions, format_rows, rows_as_json, run_doctor
-
-    rows, ok = run_doctor(DoctorOptions(quick=args.quick, address=args.address,
-                                        mlflow_uri=args.mlflow_uri, storage=args.storage,
-                                        overrides=args.overrides, paper_preset=args.paper_preset,
-                                        progress=log))
-    print(format_rows(rows))
-    if args.json:
-        print(json.dumps(rows_as_json(rows), indent=1))
-    return 0 if ok else 1
-
-
 def cmd_mlflow_ui(args: argparse.Namespace) -> int:
     from .tracking import open_dashboard, resolve_tracking_uri
 
@@ -377,23 +365,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_data_verb(sub)
 
-    p = add_verb(sub, "doctor", "check this node or cluster before a long job: environment, Ray, "
-                 "MLflow, a short Ray Train run with resume and evaluate, the paper model's "
-                 "speed, the data path; one pass/fail table, exit 1 on a failure")
-    p.add_argument("--quick", action="store_true", help="skip the paper model (CI: ~2 min on 2 cores)")
-    p.add_argument("--address", default=None, help="Ray cluster address (default: RAY_ADDRESS or "
-                   "an embedded local Ray)")
-    p.add_argument("--mlflow-uri", default=None, help="MLflow store to check and record the "
-                   f"doctor's runs in (experiment occprophet-doctor; default: $MLFLOW_TRACKING_URI, "
-                   "else a throwaway store)")
-    p.add_argument("--storage", default=None, help="checkpoint root of the doctor's runs: a "
-                   "multi-node cluster needs shared storage (default: a throwaway local directory)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a value of the training check's cpu-smoke config, e.g. "
-                   "--set train.precision=bf16 (repeatable)")
-    p.add_argument("--paper-preset", default="paper-nuscenes", help="the paper model measured")
-    p.add_argument("--json", action="store_true", help="also print the rows as JSON")
-    p.set_defaults(fn=cmd_doctor)
+    add_doctor_verb(sub)
 
     p = add_verb(sub, "mlflow-ui", "serve the MLflow dashboard on loopback, in its model-training "
                  "view")

@@ -14,8 +14,9 @@ from typing import Any, Literal, get_args
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from .config_files import (  # noqa: F401  (re-exported: the config's public surface)
-    PRESET_DIR, ConfigError, deep_merge, flatten, list_presets, parse_override, preset_description,
-    read_preset, set_dotted,
+    PRESET_DIR, RENAMED_KEYS, ConfigError, _rename_keys, deep_merge, flatten,
+    format_validation_error, list_presets, parse_override, preset_description, read_preset,
+    set_dotted,
 )
 from .storage import resolve_storage
 
@@ -26,15 +27,16 @@ Architecture = Literal["occprophet", "ocfnet"]
 WarpMode = Literal["bilinear", "nearest", "off", "released"]
 #: where F_motion comes from: the cameras (the paper), or the observed frames' ground-truth
 #: occupancy (the world-model setting: forecasting without perception)
+FastPath = Literal["auto", "on", "off"]
 InputMode = Literal["cameras", "occupancy"]
 Task = Literal["inflated-gmo", "fine-gmo", "inflated-gmo+fine-gso", "fine-gmo+fine-gso"]
 Precision = Literal["fp32", "bf16", "fp16"]
-#: model stages ``train.activation_checkpointing`` can recompute in the backward pass
-CheckpointStage = Literal["image_encoder", "lift", "observer", "forecaster", "refiner", "heads"]
-CHECKPOINT_STAGES: tuple[str, ...] = get_args(CheckpointStage)
+#: model stages ``train.recompute`` can recompute in the backward pass
+RecomputeStage = Literal["image_encoder", "lift", "observer", "forecaster", "refiner", "heads"]
+RECOMPUTE_STAGES: tuple[str, ...] = get_args(RecomputeStage)
 #: the stages of the image side, and of OccProphet's voxel part (OCFNet's has none of these)
 IMAGE_STAGES = frozenset({"image_encoder", "lift"})
-VOXEL_STAGES = frozenset(CHECKPOINT_STAGES) - IMAGE_STAGES
+VOXEL_STAGES = frozenset(RECOMPUTE_STAGES) - IMAGE_STAGES
 
 #: classes (free included) each Cam4DOcc task predicts
 TASK_CLASSES: dict[str, int] = {
@@ -120,6 +122,23 @@ def depth_bin_count(start: float, stop: float, step: float) -> int:
     return int(math.floor((stop - start) / step + 1e-6))
 
 
+#: the voxel part's representation settings: ``model.*`` field -> the argument of every
+#: representation factory (``occprophet.model.variants``) it is passed as
+REPRESENTATION_ARGS = {"voxel_channels": "embed_dims", "downsample_layers": "downsample_layers",
+                       "in_proj_kernel_size": "in_proj_kernel_size", "window_size": "window_size",
+                       "channels_per_head": "channels_per_head",
+                       "height_kernel_size": "height_kernel_size"}
+#: the ``model.*`` fields that say what the voxel part (``voxel_net``) is, per architecture:
+#: every architecture's first, then its own.  Two-stage training (``model.voxel_init``)
+#: requires them equal in both stages; the factories are built from them
+VOXEL_PART_FIELDS = {
+    "any": ("architecture", "past_frames", "future_frames", "num_classes", "voxel_norm"),
+    "occprophet": ("representation", "observer", "forecaster", "forecaster_kernel_size",
+                   "refiner", *REPRESENTATION_ARGS),
+    "ocfnet": ("ocfnet_channels", "ocfnet_fpn_channels"),
+}
+
+
 class ModelConfig(_Strict):
     architecture: Architecture = "occprophet"
     # "cameras": the paper (images -> lift -> F_motion); "occupancy": F_motion is each feature
@@ -168,6 +187,9 @@ class ModelConfig(_Strict):
     channels_per_head: int = Field(32, ge=1)
     height_kernel_size: int = Field(3, ge=1)
     in_proj_kernel_size: int = Field(3, ge=1)
+    # how the voxel part executes, not what it is: its speed rewrites (occprophet/model/fast/,
+    # the same function to float rounding) "auto" where measured faster (CPU), "on", "off"
+    fast_path: FastPath = "auto"
     # OCFNet voxel part (architecture=ocfnet)
     ocfnet_channels: int = Field(96, ge=1)
     ocfnet_fpn_channels: int = Field(192, ge=1)
@@ -175,6 +197,16 @@ class ModelConfig(_Strict):
     past_frames: int = Field(3, ge=1)
     future_frames: int = Field(4, ge=1)
     num_classes: int = Field(2, ge=2, le=3)
+
+    @property
+    def voxel_part_fields(self) -> tuple[str, ...]:
+        """The fields of ``VOXEL_PART_FIELDS`` that say what this config's voxel part is."""
+        return VOXEL_PART_FIELDS["any"] + VOXEL_PART_FIELDS[self.architecture]
+
+    @property
+    def representation_args(self) -> dict[str, Any]:
+        """The representation factory's arguments (``REPRESENTATION_ARGS``) of this config."""
+        return {arg: getattr(self, field) for field, arg in REPRESENTATION_ARGS.items()}
 
     @field_validator("voxel_init")
     @classmethod
@@ -273,10 +305,11 @@ class TrainConfig(_Strict):
     max_steps: int | None = Field(None, ge=1)
     grad_clip: float = Field(35.0, gt=0)
     precision: Precision = "fp32"
-    # activation checkpointing (torch.utils.checkpoint, non-reentrant): these stages keep only
+    # activation recompute (torch.utils.checkpoint, non-reentrant): these stages keep only
     # their inputs and are recomputed in the backward pass -- less peak memory for ~1 extra
-    # forward of them.  true = every stage, false / [] = off (default)
-    activation_checkpointing: bool | list[CheckpointStage] = False
+    # forward of them.  true = every stage, false / [] = off (default).  Formerly
+    # ``activation_checkpointing`` (still read: ``RENAMED_KEYS``)
+    recompute: bool | list[RecomputeStage] = False
     # CUDA only: fp32 matmuls and convolutions in TF32 on Ampere and later (10-bit mantissa
     # products, fp32 sums: the usual training setting; the lift geometry takes no matmul, so
     # it stays exact) and cuDNN's per-shape algorithm search (every run's shapes are fixed)
@@ -291,12 +324,17 @@ class TrainConfig(_Strict):
     figures: bool = True  # forecast pictures at each validation
 
 
+    @model_validator(mode="before")
+    @classmethod
+    def _renamed(cls, values: Any) -> Any:
+        return _rename_keys(values, "train")
+
     @property
-    def checkpoint_stages(self) -> frozenset[str]:
-        """``activation_checkpointing`` as a set of stage names."""
-        stages = self.activation_checkpointing
+    def recompute_stages(self) -> frozenset[str]:
+        """``recompute`` as a set of stage names."""
+        stages = self.recompute
         if stages is True:
-            return frozenset(CHECKPOINT_STAGES)
+            return frozenset(RECOMPUTE_STAGES)
         return frozenset(stages or ())
 
 
@@ -340,10 +378,10 @@ class Config(_Strict):
             # OCFNet is defined on ResNet50; other backbones would not be the baseline (with
             # occupancy in there is no image side, so no backbone to speak of)
             raise ValueError("model.architecture='ocfnet' requires model.backbone='r50'")
-        voxel_stages = self.train.checkpoint_stages & VOXEL_STAGES
+        voxel_stages = self.train.recompute_stages & VOXEL_STAGES
         if self.model.architecture == "ocfnet" and voxel_stages:
             raise ValueError(
-                f"train.activation_checkpointing={self.train.activation_checkpointing!r} recomputes "
+                f"train.recompute={self.train.recompute!r} recomputes "
                 f"{', '.join(sorted(voxel_stages))}, which model.architecture='ocfnet' does not have: "
                 f"list only {sorted(IMAGE_STAGES)}")
         return self
@@ -378,19 +416,6 @@ def _check_key(key: str) -> None:
                           f"{', '.join(annotation.model_fields)}")
 
 
-def _format_validation_error(err: ValidationError, source: str) -> str:
-    lines = [f"invalid configuration ({source}):"]
-    for item in err.errors():
-        key = ".".join(str(p) for p in item["loc"]) or "(config)"
-        msg = item["msg"]
-        if item["type"] == "extra_forbidden":
-            msg = "unknown key"
-        value = item.get("input")
-        shown = "" if item["type"] == "extra_forbidden" or isinstance(value, dict) else f" (got {value!r})"
-        lines.append(f"  {key}: {msg}{shown}")
-    return "\n".join(lines)
-
-
 def allowed_values(key: str) -> tuple[Any, ...] | None:
     """The Literal choices of a dotted key, e.g. ``model.representation`` -> ('e4a','bev','tpv')."""
     _check_key(key)
@@ -408,9 +433,10 @@ def load_config(preset: str = "cpu-smoke", overrides: list[str] | dict[str, Any]
     tree["preset"] = preset
     items = overrides.items() if isinstance(overrides, dict) else map(parse_override, overrides or [])
     for key, value in items:
+        key = RENAMED_KEYS.get(key, key)
         _check_key(key)
         set_dotted(tree, key, value)
     try:
         return Config.model_validate(tree)
     except ValidationError as err:
-        raise ConfigError(_format_validation_error(err, f"preset {preset!r}")) from None
+        raise ConfigError(format_validation_error(err, f"preset {preset!r}")) from None

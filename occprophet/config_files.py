@@ -91,3 +91,38 @@ def set_dotted(tree: dict[str, Any], key: str, value: Any) -> None:
     for part in parents:
         node = node.setdefault(part, {})
     node[leaf] = value
+
+
+#: dotted keys that were renamed -> their name now; configs, presets, sweep specs and
+#: checkpoints that still use the old name keep working
+RENAMED_KEYS = {"train.activation_checkpointing": "train.recompute"}
+
+
+def _rename_keys(values: Any, group: str) -> Any:
+    """``values`` (one group's mapping) with the renamed keys of ``group`` under their new name;
+    ValueError when both names are given."""
+    if not isinstance(values, dict):
+        return values
+    values = dict(values)
+    for old, new in RENAMED_KEYS.items():
+        old_group, old_key = old.split(".", 1)
+        if old_group == group and old_key in values:
+            new_key = new.split(".", 1)[1]
+            if new_key in values:
+                raise ValueError(f"{old} and {new} both given: {old} is the old name of {new}")
+            values[new_key] = values.pop(old_key)
+    return values
+
+
+def format_validation_error(err: Any, source: str) -> str:
+    """A pydantic ValidationError as lines naming each dotted key."""
+    lines = [f"invalid configuration ({source}):"]
+    for item in err.errors():
+        key = ".".join(str(p) for p in item["loc"]) or "(config)"
+        msg = item["msg"]
+        if item["type"] == "extra_forbidden":
+            msg = "unknown key"
+        value = item.get("input")
+        shown = "" if item["type"] == "extra_forbidden" or isinstance(value, dict) else f" (got {value!r})"
+        lines.append(f"  {key}: {msg}{shown}")
+    return "\n".join(lines)

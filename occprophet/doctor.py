@@ -44,7 +44,7 @@ DOCTOR_EXPERIMENT = "occprophet-doctor"
 STEPS, VAL_EVERY = 4, 2
 TRAIN_OVERRIDES = [f"train.max_steps={STEPS}", f"train.val_every={VAL_EVERY}", "train.val_limit=2",
                    f"train.log_every={VAL_EVERY}", "train.figures=false", "train.keep_checkpoints=2",
-                   "train.warmup_iters=1", "train.activation_checkpointing=true"]
+                   "train.warmup_iters=1", "train.recompute=true"]
 #: how close the resumed run's final validation loss must come to the uninterrupted run's
 #: (relative): exact on CPU kernels; a GPU's atomic sums (index_add_) differ in the last bits
 RESUME_TOLERANCE = 1e-3
@@ -112,7 +112,7 @@ class Doctor:
         return any(r.status == FAIL for r in self.rows)
 
     def run(self) -> list[Row]:
-        from .train.driver import RAY_ENV_DEFAULTS
+        from .train.ray_env import RAY_ENV_DEFAULTS
 
         for key, value in RAY_ENV_DEFAULTS.items():
             os.environ.setdefault(key, value)
@@ -125,12 +125,12 @@ class Doctor:
             self.check("mlflow run", self._mlflow_run, ("train (Ray Train)",))
             self.check("resume from checkpoint", self._resume, ("train (Ray Train)",))
             self.check("evaluate checkpoint", self._evaluate, ("resume from checkpoint",))
-            self.check("generators in checkpoints", self._generators)
+            self.check("generators in checkpoints", _generators)
             if self.o.quick:
                 self.rows.append(Row("paper model", SKIP, "--quick"))
             else:
-                self.check("paper model", self._paper_model)
-            self.check("data path", self._data_path)
+                self.check("paper model", lambda: _paper_model(self.o, self.facts))
+            self.check("data path", lambda: _data_path(self.o, self.facts))
         finally:
             self._shutdown()
         return self.rows
@@ -160,7 +160,7 @@ class Doctor:
     def _ray(self) -> str:
         import ray
 
-        from .train.driver import init_ray
+        from .train.ray_env import init_ray
 
         address = self.o.address or os.environ.get("RAY_ADDRESS")
         if address and address not in ("auto", "local"):
@@ -194,16 +194,11 @@ class Doctor:
                        address=self.o.address, max_failures=0, log_profile=False,
                        system_metrics=False)
 
-    def _train_config(self):
-        from .config import load_config
-
-        return load_config("cpu-smoke", TRAIN_OVERRIDES + list(self.o.overrides))
-
     def _train(self) -> str:
         from .collectives import CPU_BACKEND, GPU_BACKEND
         from .train.driver import check_run, train_checked
 
-        cfg = self._train_config()
+        cfg = _train_config(self.o)
         spec = check_run(cfg, self._run_spec(f"doctor-{time.strftime('%Y%m%d-%H%M%S')}"))
         summary = train_checked(cfg, spec)
         self.facts["train"] = summary
@@ -238,7 +233,7 @@ class Doctor:
 
         first = self.facts["train"]
         start = join(first["storage"], f"checkpoint_step={VAL_EVERY:07d}")
-        cfg = self._train_config()
+        cfg = _train_config(self.o)
         spec = self._run_spec(f"{first['name']}-resumed", resume_from=start)
         summary = train_checked(cfg, spec.model_copy(update={"tags": {"occprophet.doctor": "resume"}}))
         self.facts["resumed"] = summary
@@ -271,75 +266,88 @@ class Doctor:
                              "sequences of 2")
         return f"{Path(checkpoint).name} on {device}: 2 sequences, GMO IoU_c {score:.2f}"
 
-    def _generators(self) -> str:
-        import numpy as np
-        import torch
-
-        from .profiling import default_device
-        from .train.steps import rng_state, set_rng_state
-
-        device = torch.device(default_device())
-        state = rng_state(device)
-
-        def draws():
-            values = [torch.rand(4).tolist(), np.random.rand(2).tolist(), __import__("random").random()]
-            if device.type == "cuda":
-                values.append(torch.rand(4, device=device).tolist())
-            return values
-
-        before = draws()
-        set_rng_state(state, device)
-        if draws() != before:
-            raise StepFailed(f"a restored checkpoint does not replay the generators of {device}")
-        return f"{', '.join(sorted(state))}: restored and replayed on {device}"
-
-    def _paper_model(self) -> tuple[str, str]:
-        import torch
-
-        from .config import load_config
-        from .profiling import default_device, measure
-
-        cfg = load_config(self.o.paper_preset)
-        device = default_device()
-        on_gpu = device == "cuda"
-        # a CPU node gets the forward only: the paper train step needs ~24 GB and minutes there
-        report = measure(cfg, device, iters=3 if on_gpu else 1, warmup=1 if on_gpu else 0,
-                         train_step=on_gpu)
-        forward = report["forward"]
-        fps = 1000.0 / forward["latency_ms"] * cfg.train.batch_size
-        self.facts["paper_train_per_s"] = report.get("train_step", {}).get("per_second")
-        where = torch.cuda.get_device_name() if on_gpu else "CPU"
-        text = (f"{cfg.preset} ({report['precision']}) on {where}: forward "
-                f"{forward['latency_ms']:.0f} ms = {fps:.2f} FPS (paper {PAPER_FPS} FPS on an RTX 4090)")
-        if on_gpu:
-            step = report["train_step"]
-            text += (f"; train step {step['latency_ms']:.0f} ms, peak "
-                     f"{step['peak_memory_mb'] / 1024:.1f} GB (paper {PAPER_MEMORY_GB:g} GB)")
-            return PASS, text
-        return INFO, text + "; train step: GPU only"
-
-    def _data_path(self) -> tuple[str, str]:
-        from .config import load_config
-        from .data.bench import bench
-
-        paper = not self.o.quick
-        cfg = load_config(self.o.paper_preset) if paper else self._train_config()
-        report = bench(cfg, n=2 if paper else 8)
-        per_worker = report["sequences_per_s"]
-        rate = self.facts.get("paper_train_per_s") if paper else self.facts.get("samples_per_s")
-        text = f"{cfg.preset} data ({report['source']}): {per_worker:.2f} sequences/s per loader worker"
-        if not rate:
-            return INFO, text + "; no training rate measured to compare with"
-        needed = max(1, math.ceil(rate / per_worker))
-        text += f"; training takes {rate:.2f} samples/s per worker"
-        if cfg.data.num_workers == 0:   # loaded in the training process, between steps
-            return PASS, text + (f": loading in the training process (data.num_workers=0) costs "
-                                 f"~{100 * rate / per_worker:.0f} % of its time")
-        text += f": data.num_workers >= {needed} (preset: {cfg.data.num_workers})"
-        return (WARN if cfg.data.num_workers < needed else PASS), text
-
-
 # --------------------------------------------------------------------------------- helpers
+
+def _train_config(o: DoctorOptions):
+    """The training check's config: cpu-smoke, the doctor's schedule, the user's overrides."""
+    from .config import load_config
+
+    return load_config("cpu-smoke", TRAIN_OVERRIDES + list(o.overrides))
+
+
+def _paper_model(o: DoctorOptions, facts: dict[str, Any]) -> tuple[str, str]:
+    """The paper model's latency, FPS and (GPU) train step and peak memory."""
+    import torch
+
+    from .config import load_config
+    from .profiling import default_device, measure
+
+    cfg = load_config(o.paper_preset)
+    device = default_device()
+    on_gpu = device == "cuda"
+    # a CPU node gets the forward only: the paper train step needs ~24 GB and minutes there
+    report = measure(cfg, device, iters=3 if on_gpu else 1, warmup=1 if on_gpu else 0,
+                     train_step=on_gpu)
+    forward = report["forward"]
+    fps = 1000.0 / forward["latency_ms"] * cfg.train.batch_size
+    facts["paper_train_per_s"] = report.get("train_step", {}).get("per_second")
+    where = torch.cuda.get_device_name() if on_gpu else "CPU"
+    text = (f"{cfg.preset} ({report['precision']}) on {where}: forward "
+            f"{forward['latency_ms']:.0f} ms = {fps:.2f} FPS (paper {PAPER_FPS} FPS on an RTX 4090)")
+    if on_gpu:
+        step = report["train_step"]
+        text += (f"; train step {step['latency_ms']:.0f} ms, peak "
+                 f"{step['peak_memory_mb'] / 1024:.1f} GB (paper {PAPER_MEMORY_GB:g} GB)")
+        return PASS, text
+    return INFO, text + "; train step: GPU only"
+
+def _data_path(o: DoctorOptions, facts: dict[str, Any]) -> tuple[str, str]:
+    """One data worker's sequences/s against the measured training rate."""
+    from .config import load_config
+    from .data.bench import bench
+
+    paper = not o.quick
+    cfg = load_config(o.paper_preset) if paper else _train_config(o)
+    report = bench(cfg, n=2 if paper else 8)
+    per_worker = report["sequences_per_s"]
+    rate = facts.get("paper_train_per_s") if paper else facts.get("samples_per_s")
+    text = f"{cfg.preset} data ({report['source']}): {per_worker:.2f} sequences/s per loader worker"
+    if not rate:
+        return INFO, text + "; no training rate measured to compare with"
+    needed = max(1, math.ceil(rate / per_worker))
+    text += f"; training takes {rate:.2f} samples/s per worker"
+    if cfg.data.num_workers == 0:   # loaded in the training process, between steps
+        return PASS, text + (f": loading in the training process (data.num_workers=0) costs "
+                             f"~{100 * rate / per_worker:.0f} % of its time")
+    text += f": data.num_workers >= {needed} (preset: {cfg.data.num_workers})"
+    return (WARN if cfg.data.num_workers < needed else PASS), text
+
+
+
+def _generators() -> str:
+    """Every generator a checkpoint carries for this node's device, saved, drawn from,
+    restored: the same draws again."""
+    import numpy as np
+    import torch
+
+    from .profiling import default_device
+    from .train.steps import rng_state, set_rng_state
+
+    device = torch.device(default_device())
+    state = rng_state(device)
+
+    def draws():
+        values = [torch.rand(4).tolist(), np.random.rand(2).tolist(), __import__("random").random()]
+        if device.type == "cuda":
+            values.append(torch.rand(4, device=device).tolist())
+        return values
+
+    before = draws()
+    set_rng_state(state, device)
+    if draws() != before:
+        raise StepFailed(f"a restored checkpoint does not replay the generators of {device}")
+    return f"{', '.join(sorted(state))}: restored and replayed on {device}"
+
 
 def _finite(value: Any) -> bool:
     return isinstance(value, (int, float)) and math.isfinite(value)

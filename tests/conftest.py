@@ -24,7 +24,7 @@ def pytest_configure(config):
         # the `ray start` clusters of the tests start no idle workers either (the embedded
         # ones get this from start_local_ray): on a 2-core CI box every such process is CPU
         # taken from the tests
-        from occprophet.train.driver import NO_IDLE_WORKERS
+        from occprophet.train.ray_env import NO_IDLE_WORKERS
         for key, value in NO_IDLE_WORKERS.items():
             os.environ.setdefault(key, value)
 

@@ -274,7 +274,7 @@ def test_dockerfile_final_user_is_ray_not_root():
     assert users and users[-1] == "ray"
 
 
-def test_dockerfile_copies_pyproject_before_source_and_installs_server_extra():
+def test_dockerfile_copies_pyproject_before_source_and_installs_server_and_gpu_extras():
     lines = _dockerfile_lines()
     copies = [(i, ln) for i, ln in enumerate(lines) if ln.upper().startswith("COPY ")]
     sources = {i: [a for a in ln.split()[1:-1] if not a.startswith("--")] for i, ln in copies}
@@ -286,9 +286,10 @@ def test_dockerfile_copies_pyproject_before_source_and_installs_server_extra():
     # pyproject.toml alone, then its dependencies installed, then the source: layer caching
     assert deps and first_pyproject < deps[0] < first_source, \
         "COPY pyproject.toml + RUN pip install <its dependencies> must come before the source"
-    install = [i for i, ln in enumerate(lines) if re.search(r"pip install .*['\"]\.\[server\]['\"]", ln)]
+    install = [i for i, ln in enumerate(lines)
+               if re.search(r"pip install .*['\"]\.\[server,gpu\]['\"]", ln)]
     assert install and install[-1] > first_source
-    assert "server" in _pyproject()["project"]["optional-dependencies"]
+    assert {"server", "gpu"} <= set(_pyproject()["project"]["optional-dependencies"])
     for src in {src for srcs in sources.values() for src in srcs}:  # everything the Dockerfile copies exists in the build context
         assert (REPO / src).exists(), f"COPY {src}: not in the repository"
 

@@ -101,7 +101,7 @@ class SyncOps(TorchDispatchMode):
 
 
 @pytest.mark.parametrize("preset,overrides", [
-    ("cpu-smoke", ["train.activation_checkpointing=true"]),
+    ("cpu-smoke", ["train.recompute=true"]),
     ("cpu-smoke", ["model.representation=tpv", "train.precision=bf16"]),
     ("cpu-smoke", ["model.architecture=ocfnet", "model.backbone=r50"]),
     ("cpu-forecast", []),

@@ -105,8 +105,8 @@ def test_ray_job_submit_runs_a_sweep(head, tmp_path):
 def test_the_doctor_as_a_ray_job_passes_and_names_a_failing_step(head, tmp_path):
     """`ray job submit -- occprophet doctor --quick`: the real training path on the cluster
     (run, resume, evaluate, MLflow), one table, exit 0; then the same with a training config
-    no worker can run: that row FAILs with the worker's one-line reason, what needs it is
-    skipped, exit 1."""
+    no worker can run: that row FAILs with a one-line reason (before any worker starts), what
+    needs it is skipped, exit 1."""
     address, env = head
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     submit = [RAY, "job", "submit", "--address", address, "--working-dir", str(REPO), "--",
@@ -131,7 +131,7 @@ def test_the_doctor_as_a_ray_job_passes_and_names_a_failing_step(head, tmp_path)
     assert failing.returncode != 0
     table, rows = _doctor_table(failing.stdout)
     status, reason = rows["train (Ray Train)"]
-    assert status == "FAIL" and "fewer than 1000 per worker" in reason, table
+    assert status == "FAIL" and "fewer than train.batch_size=1000 per worker" in reason, table
     assert "\n" not in reason
     assert rows["resume from checkpoint"][0] == rows["evaluate checkpoint"][0] == "skip"
     assert rows["ray cluster"][0] == rows["mlflow store"][0] == "pass"

@@ -27,7 +27,8 @@ from process_groups import stop_group
 from occprophet.cli import main
 from occprophet.config import load_config
 from occprophet.mlflow_server import wait_healthy
-from occprophet.train.driver import RunSpec, format_summary, run_training, start_local_ray
+from occprophet.train.driver import RunSpec, format_summary, run_training
+from occprophet.train.ray_env import start_local_ray
 from waiting import exited, wait_for
 
 # one xdist group per Ray module: its tests share one cluster, on one worker (README)

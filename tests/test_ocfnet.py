@@ -7,7 +7,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from occprophet.config import ConfigError, load_config
-from occprophet.model.ocfnet import RESNET3D_BLOCKS, OCFNetForecaster
+from occprophet.model.ocfnet import RESNET3D_BLOCKS, OCFNetVoxelNet
 
 torch.set_num_threads(1)
 
@@ -66,7 +66,7 @@ def _numel(module: torch.nn.Module) -> int:
 
 def test_output_shapes_and_gradients():
     torch.manual_seed(0)
-    model = OCFNetForecaster(**TINY).train()
+    model = OCFNetVoxelNet(**TINY).train()
     x = torch.randn(2, 3, TINY["in_channels"], *GRID)
     out = model(x)
     assert out["occupancy"].shape == (2, 6, 2, *GRID)
@@ -85,7 +85,7 @@ def test_channel_blocks_map_to_frames():
     # each output frame reads its own channel block of the FPN output (upstream view semantics):
     # perturbing FPN channels of frame 0 only must leave the other frames unchanged
     torch.manual_seed(0)
-    model = OCFNetForecaster(**TINY).eval()
+    model = OCFNetVoxelNet(**TINY).eval()
     branch = model.occupancy
     x = torch.randn(1, 3 * TINY["in_channels"], *GRID)
     feats = branch.neck([p(f) for p, f in zip(branch.predictor, branch.encoder(x))])
@@ -105,7 +105,7 @@ def test_channel_blocks_map_to_frames():
 
 def test_tiny_on_meta():
     with torch.device("meta"):
-        model = OCFNetForecaster(**TINY)
+        model = OCFNetVoxelNet(**TINY)
         out = model(torch.empty(1, 3, TINY["in_channels"], *GRID))
     assert out["occupancy"].is_meta and out["occupancy"].shape == (1, 6, 2, *GRID)
     assert out["flow"].shape == (1, 6, 3, *GRID)
@@ -116,7 +116,7 @@ def test_one_stage_by_hand():
     # paper encoder stage 0: 2 BasicBlocks at 96 ch, stride 1, identity shortcuts:
     # 4 convs 3x3x3 96->96 (4 * 27*96*96 = 995,328) + 4 BN (4 * 2*96 = 768) = 996,096
     with torch.device("meta"):
-        model = OCFNetForecaster(**PAPER)
+        model = OCFNetVoxelNet(**PAPER)
     assert _numel(model.occupancy.encoder.stages[0]) == 996_096
     # predictor level 0 (96 -> 192 ch, kernel 3x3x1): 2 x (9*96*96 + 192) + (9*96*192 + 384
     # + 1x1 proj 96*192 + 384) + 2 x (9*192*192 + 384) = 166,272 + 185,088 + 664,320
@@ -128,7 +128,7 @@ def test_one_stage_by_hand():
 
 def test_paper_size_cost_on_meta():
     with torch.device("meta"):
-        model = OCFNetForecaster(**PAPER)
+        model = OCFNetVoxelNet(**PAPER)
     n = _numel(model)
     assert n == expected_params(**PAPER)
     assert abs(n - PAPER_PARAMS) <= 0.01 * PAPER_PARAMS
@@ -144,9 +144,9 @@ def test_paper_size_cost_on_meta():
 
 def test_bad_widths_rejected():
     with pytest.raises(ValueError, match="fpn_channels"):
-        OCFNetForecaster(**{**TINY, "fpn_channels": 8})  # 8 channels cannot split over 6 frames
+        OCFNetVoxelNet(**{**TINY, "fpn_channels": 8})  # 8 channels cannot split over 6 frames
     with pytest.raises(ValueError, match="expected"):
-        OCFNetForecaster(**TINY)(torch.zeros(1, 2, TINY["in_channels"], *GRID))
+        OCFNetVoxelNet(**TINY)(torch.zeros(1, 2, TINY["in_channels"], *GRID))
 
 
 def test_ocfnet_heads_need_four_channels_per_output_slot():
@@ -166,11 +166,11 @@ def test_recompute_stages_of_the_voxel_part_are_refused_naming_the_key():
 
     ocfnet = {"model.architecture": "ocfnet", "model.backbone": "r50"}
     for stages in (["image_encoder", "observer"], True):
-        with pytest.raises(ConfigError, match=r"train\.activation_checkpointing.*observer"):
-            load_config("cpu-smoke", {**ocfnet, "train.activation_checkpointing": stages})
-    cfg = load_config("cpu-smoke", {**ocfnet, "train.activation_checkpointing": ["image_encoder", "lift"]})
+        with pytest.raises(ConfigError, match=r"train\.recompute.*observer"):
+            load_config("cpu-smoke", {**ocfnet, "train.recompute": stages})
+    cfg = load_config("cpu-smoke", {**ocfnet, "train.recompute": ["image_encoder", "lift"]})
     with torch.device("meta"):
         model, _ = build_training_model(cfg)
-    assert model.image_encoder.trunk.checkpoint_blocks and model.lift.checkpoint
+    assert model.image_encoder.trunk.recompute and model.lift.recompute
     with pytest.raises(ValueError, match="no stage heads"):
-        model.set_activation_checkpointing(frozenset({"heads"}))
+        model.set_recompute(frozenset({"heads"}))

@@ -99,3 +99,40 @@ def test_weights_only_checkpoint_loads_for_evaluation_not_training(tmp_path):
     assert all(torch.equal(v, runner.model.state_dict()[k]) for k, v in model.state_dict().items())
     with pytest.raises(CheckpointError, match="weights only"):
         TrainRunner(cfg).restore(tmp_path / "best")
+
+
+class _Recorder:
+    """The LoopEvents of a caller that only remembers what the runner told it."""
+
+    def __init__(self) -> None:
+        self.logs: list[tuple[int, bool]] = []
+        self.validations = []
+
+    def logged(self, step, stats, rates, eta_s, validating) -> None:
+        assert {"loss", "grad_norm", "lr"} <= set(stats) and eta_s >= 0
+        self.logs.append((step, validating))
+
+    def validated(self, validation) -> None:
+        self.validations.append(validation)
+
+
+def test_the_runner_owns_the_cadence_and_the_best_score():
+    """Validations every val_every steps and at the last, log lines every log_every and at the
+    last; each validation says whether its ~IoU_f is the best so far, and the runner's best
+    score and step are the first maximum -- what the worker checkpoints as best_checkpoint."""
+    cfg = load_config("cpu-smoke", {**SMALL, "train.max_steps": 5, "train.val_every": 2,
+                                    "train.log_every": 3, "train.batch_size": 1,
+                                    "model.voxel_norm": "group"})
+    runner, events = TrainRunner(cfg), _Recorder()
+    runner.run(events)
+    assert [v.step for v in events.validations] == [2, 4, 5]
+    assert events.logs == [(3, False), (5, True)]
+    assert runner.state.step == 5 and [h["step"] for h in runner.state.history] == [2, 4, 5]
+    best = -float("inf")
+    for v in events.validations:
+        assert v.score == v.values["val/iou_f_pooled/gmo"] and v.improved == (v.score > best)
+        best = max(best, v.score)
+    first_max = max(events.validations, key=lambda v: (v.score, -v.step))
+    assert (runner.state.best_score, runner.state.best_step) == (first_max.score, first_max.step)
+    runner.run(events)                 # at the end already: nothing more happens
+    assert len(events.validations) == 3

@@ -1,13 +1,12 @@
-"""The speed-motivated layouts of TAF / E4A / ConvNormAct compute what the plain formulas compute.
+"""The fast path (``occprophet.model.fast``, ``model.fast_path``) computes what the package's
+plain modules compute.
 
-TAF writes its broadcast sum in (B, T, X, Y, Z, E) memory order (bit-identical values), the
-E4A decoder runs its trilinear upsample and 3x3x3 conv channels-last on CPU, and so does every
-stride-1 3-D ConvNormAct conv (same function, different fp32 rounding).  The references below are the obvious formulas, written out here
-from the modules' own submodules with plain permutes and NCDHW tensors everywhere, independent
-of the code under test.  Checks: float64 agreement to ~1e-14 (outputs, input and parameter
-gradients, train and eval mode), fp32 accuracy against that float64 run about the reference's
-own (``check_equivalent`` says how that is posed), and the whole cpu-smoke / cpu-demo models
-with the references patched in.
+The plain path is the paper's formulas as the modules state them (E4A, TAF, ConvNormAct,
+NCDHW); the fast path skips work known to be zero, runs the E4A decoder on TAF's factors and
+takes CPU-friendly layouts.  Checks: float64 agreement to ~1e-14 (outputs, input and parameter
+gradients, train and eval mode), fp32 accuracy against that float64 run about the plain path's
+own (``check_equivalent`` says how that is posed), per module, per representation x forecaster
+and for whole models.
 """
 
 from __future__ import annotations
@@ -22,83 +21,42 @@ import torch.nn.functional as F
 from occprophet.config import load_config
 from occprophet.data.batch import random_batch
 from occprophet.model import build_model
-from occprophet.train.model_setup import build_training_model
-from occprophet.model.e4a import E4A, padded_size
 from occprophet.model.branch import ForecastBranch
+from occprophet.model.e4a import E4A
+from occprophet.model.fast import set_fast_path
+from occprophet.model.fast.e4a import taf_forward
 from occprophet.model.forecaster import FORECASTER_MODES
-from occprophet.model.layers import ConvNormAct, batch_norm_to_group_norm, fold_time
+from occprophet.model.layers import ConvNormAct, batch_norm_to_group_norm
 from occprophet.model.taf import TriplingAttentionFusion
 from occprophet.model.variants import REPRESENTATIONS
+from occprophet.train.model_setup import build_training_model
 
 ATOL = 1e-5
 CL = torch.channels_last_3d
 
 
-# --------------------------------------------------------------------------- references
-
-def reference_taf(m: TriplingAttentionFusion, u: torch.Tensor) -> torch.Tensor:
-    """Paper Eq. 1-4, plain permutes: out[b, t, :, x, y, z] = bev[x, y] + scene + height[z]."""
-    b, t, e, x, y, z = u.shape
-    frames = u.reshape(b * t, e, x, y, z)
-    scene = m.scene_proj(frames.mean(dim=(2, 3, 4), keepdim=True)).view(b, t, e)
-    scene = m.ta_scene(scene)                                                # (B, T, E)
-    bev = m.bev_block(frames.mean(dim=4).permute(0, 2, 3, 1))                # (BT, X, Y, E)
-    bev = m.ta_bev(bev.view(b, t, x, y, e).permute(0, 2, 3, 1, 4))          # (B, X, Y, T, E)
-    height = m.height_proj(frames.mean(dim=(2, 3))).view(b, t, e, z)
-    height = m.ta_height(height.permute(0, 3, 1, 2))                         # (B, Z, T, E)
-    out = (bev.permute(0, 3, 4, 1, 2)[..., None]                            # (B, T, E, X, Y, 1)
-           + scene[:, :, :, None, None, None]
-           + height.permute(0, 2, 3, 1)[:, :, :, None, None, :])            # (B, T, E, 1, 1, Z)
-    out = out.contiguous()
-    return out + u if m.residual else out
-
+# --------------------------------------------------------------------------- the two paths
 
 @contextlib.contextmanager
-def plain_convs():
-    """ConvNormAct as the plain ``nn.Sequential`` it is: conv, norm, act, NCDHW throughout."""
-    saved = ConvNormAct.forward
-    ConvNormAct.forward = torch.nn.Sequential.forward
+def fast_path(module: torch.nn.Module, mode: str):
+    """Every switchable module of ``module`` on ``mode`` for the block, then as before."""
+    saved = {m: m.fast_path for m in module.modules() if hasattr(type(m), "fast_path")}
+    set_fast_path(module, mode)
     try:
-        yield
+        yield module
     finally:
-        ConvNormAct.forward = saved
+        for m, value in saved.items():
+            m.fast_path = value
 
 
-def reference_e4a(m: E4A, feats: torch.Tensor, last: int | None = None) -> torch.Tensor:
-    """The U-Net of E4A, NCDHW throughout, each decoder ``Sequential(upsample, conv)`` called;
-    with ``last``, the last ``last`` frames of its output."""
-    with plain_convs():
-        out = _reference_e4a(m, feats)
-    return out if last is None else out[:, out.shape[1] - last:]
+def on_plain(m, x, **kwargs):
+    with fast_path(m, "off"):
+        return m(x, **kwargs)
 
 
-def _reference_e4a(m: E4A, feats: torch.Tensor) -> torch.Tensor:
-    x, b, t = fold_time(feats)
-    size = x.shape[-3:]
-    pad = [padded_size(s, m.divisor) - s for s in size]
-    x = m.in_proj(F.pad(x, (0, pad[2], 0, pad[1], 0, pad[0])))
-    skips = []
-    for down in m.encoder:
-        skips.append(x)
-        x = down(x)
-    for fusion, up, skip in zip(m.fusions, m.decoder, reversed(skips)):
-        x = reference_taf(fusion, x.reshape(b, t, *x.shape[1:]))
-        x = up(x.flatten(0, 1).contiguous()) + skip
-    x = x[..., :size[0], :size[1], :size[2]]
-    return x.reshape(b, t, *x.shape[1:])
-
-
-@contextlib.contextmanager
-def reference_forwards():
-    """Swap the reference formulas in for TAF, E4A and ConvNormAct (the whole model, BEV / TPV
-    styles and heads included, then runs on them)."""
-    saved = TriplingAttentionFusion.forward, E4A.forward
-    TriplingAttentionFusion.forward, E4A.forward = reference_taf, reference_e4a
-    try:
-        with plain_convs():
-            yield
-    finally:
-        TriplingAttentionFusion.forward, E4A.forward = saved
+def on_fast(m, x, **kwargs):
+    with fast_path(m, "on"):
+        return m(x, **kwargs)
 
 
 def _run(module, forward, inputs, grad_out):
@@ -179,21 +137,21 @@ def check_equivalent(module, new_forward, ref_forward, inputs, grad_out) -> None
 @pytest.mark.numerics
 @pytest.mark.parametrize("shape", [(1, 3, 16, 8, 8, 2), (2, 3, 16, 6, 5, 3), (1, 9, 16, 4, 4, 1)])
 @pytest.mark.parametrize("residual", [False, True])
-def test_taf_matches_reference(shape, residual):
+def test_fast_taf_matches_plain(shape, residual):
     torch.manual_seed(0)
     taf = TriplingAttentionFusion(shape[2], 2, timesteps=shape[1], window_size=4,
                                   residual=residual).train()
     u, g = torch.randn(shape), torch.randn(shape)
     with torch.no_grad():   # same additions in the same order: bit-identical forward
-        assert torch.equal(taf(u), reference_taf(taf, u))
-    check_equivalent(taf, TriplingAttentionFusion.forward, reference_taf, u, g)
+        assert torch.equal(taf_forward(taf, u), taf(u))
+    check_equivalent(taf, taf_forward, TriplingAttentionFusion.forward, u, g)
 
 
 def test_taf_output_memory_format_contract():
-    """Each frame is channels_last_3d and folding T into the batch is a view."""
+    """The fast TAF: each frame is channels_last_3d and folding T into the batch is a view."""
     taf = TriplingAttentionFusion(16, 2, timesteps=3, window_size=4)
     for shape in [(1, 3, 16, 8, 8, 2), (2, 3, 16, 6, 5, 3), (1, 3, 16, 1, 1, 1)]:
-        out = taf(torch.randn(shape))
+        out = taf_forward(taf, torch.randn(shape))
         assert out.permute(0, 1, 3, 4, 5, 2).is_contiguous()                 # (B, T, X, Y, Z, E)
         frames = out.flatten(0, 1)
         assert frames.data_ptr() == out.data_ptr()                         # a view, no copy
@@ -206,7 +164,7 @@ def test_taf_output_memory_format_contract():
 def factored_norm_everywhere(monkeypatch):
     """The decoder's norms run on the factors at every level (by default only volumes as large
     as the paper's do, which no test shape here is)."""
-    from occprophet.model import factored
+    from occprophet.model.fast import factored
 
     monkeypatch.setattr(factored, "FACTORED_NORM_MIN_DEPTH", 0)
     monkeypatch.setattr(factored, "FACTORED_NORM_MIN_VOXELS", 0)
@@ -222,7 +180,7 @@ def factored_norm_everywhere(monkeypatch):
                                                 # identity in-projection, every axis padded
                                                 (8, 2, (7, 9, 5), 2)])
 @pytest.mark.parametrize("factored", [False, True])
-def test_e4a_matches_reference(mode, norm, cin, t, grid, layers, factored, request):
+def test_fast_e4a_matches_plain(mode, norm, cin, t, grid, layers, factored, request):
     if factored:
         request.getfixturevalue("factored_norm_everywhere")
     torch.manual_seed(0)
@@ -232,14 +190,14 @@ def test_e4a_matches_reference(mode, norm, cin, t, grid, layers, factored, reque
     e4a.train(mode == "train")
     x, g = torch.randn(1, t, cin, *grid), torch.randn(1, t, 8, *grid)
     assert e4a(x).shape == (1, t, 8, *grid)
-    check_equivalent(e4a, E4A.forward, reference_e4a, x, g)
+    check_equivalent(e4a, on_fast, on_plain, x, g)
 
 
 @pytest.mark.numerics
 @pytest.mark.parametrize("mode", ["train", "eval"])
 @pytest.mark.parametrize("norm", ["batch", "group"])
 @pytest.mark.parametrize("cin,grid", [(5, (16, 16, 4)), (8, (16, 8, 10))])
-def test_e4a_last_frames_match_the_reference_cut(mode, norm, cin, grid, factored_norm_everywhere):
+def test_fast_e4a_last_frames_match_the_plain_cut(mode, norm, cin, grid, factored_norm_everywhere):
     """``E4A(x, last=k)``, which writes its top level for the last k frames only (two sequences:
     the pick is per sequence), equals the last k frames of the whole output."""
     torch.manual_seed(0)
@@ -248,8 +206,8 @@ def test_e4a_last_frames_match_the_reference_cut(mode, norm, cin, grid, factored
         batch_norm_to_group_norm(e4a)
     e4a.train(mode == "train")
     x, g = torch.randn(2, 4, cin, *grid), torch.randn(2, 3, 8, *grid)
-    check_equivalent(e4a, lambda m, v: E4A.forward(m, v, last=3),
-                     lambda m, v: reference_e4a(m, v, last=3), x, g)
+    check_equivalent(e4a, lambda m, v: on_fast(m, v, last=3),
+                     lambda m, v: on_plain(m, v, last=3), x, g)
 
 
 @pytest.mark.numerics
@@ -263,10 +221,10 @@ def test_fp32_check_rejects_a_lossy_kernel():
     def lossy(m, feats):
         if feats.dtype == torch.float32:
             feats = feats.to(torch.bfloat16).float()
-        return reference_e4a(m, feats)
+        return on_plain(m, feats)
 
     with pytest.raises(AssertionError, match="fp32 output"):
-        check_equivalent(e4a, lossy, reference_e4a, x, g)
+        check_equivalent(e4a, lossy, on_plain, x, g)
 
 
 # --------------------------------------------------------------------------- whole models
@@ -286,14 +244,13 @@ def _model_and_motion(preset: str):
 
 @pytest.mark.numerics
 @pytest.mark.parametrize("preset", ["cpu-smoke", "cpu-demo"])
-def test_model_matches_reference_formulas(preset):
+def test_fast_model_matches_plain(preset):
     model, batch, motion = _model_and_motion(preset)
 
     # whole model, fp32, eval (running statistics: well conditioned) -> same outputs to 1e-5
     with torch.no_grad():
-        out = model(batch)
-        with reference_forwards():
-            ref = model(batch)
+        out = on_fast(model, batch)
+        ref = on_plain(model, batch)
     assert out.keys() == ref.keys()
     for key in out:
         assert out[key].shape == ref[key].shape
@@ -308,8 +265,7 @@ def test_model_matches_reference_formulas(preset):
     def run(reference: bool):
         voxel.zero_grad(set_to_none=True)
         x = motion.clone().requires_grad_()
-        with reference_forwards() if reference else contextlib.nullcontext():
-            out = voxel(x)
+        out = (on_plain if reference else on_fast)(voxel, x)
         loss = sum((v * torch.linspace(-1, 1, v.numel(), dtype=v.dtype).view_as(v)).sum()
                    for v in out.values())
         loss.backward()
@@ -320,11 +276,6 @@ def test_model_matches_reference_formulas(preset):
         assert err < 1e-10, f"{preset} voxel part (float64, train) {name}: relative diff {err:.3g}"
 
 
-def _on_reference(m, x):
-    with reference_forwards():
-        return m(x)
-
-
 #: small, but every path runs: Cin != C (in-projection), X 6 and Z 3 padded for E4A (L=2)
 VARIANT_GRID = (6, 4, 3)
 
@@ -332,7 +283,7 @@ VARIANT_GRID = (6, 4, 3)
 @pytest.mark.numerics
 @pytest.mark.parametrize("forecaster", FORECASTER_MODES)
 @pytest.mark.parametrize("representation", sorted(REPRESENTATIONS))
-def test_branch_matches_reference_every_variant(representation, forecaster):
+def test_fast_branch_matches_plain_every_variant(representation, forecaster):
     """One ForecastBranch (BatchNorm, training mode) per representation x forecaster: outputs,
     input and parameter gradients of the fast layouts against the plain formulas."""
     torch.manual_seed(0)
@@ -342,13 +293,13 @@ def test_branch_matches_reference_every_variant(representation, forecaster):
     branch = ForecastBranch(5, 4, 3, 2, forecaster=forecaster,
                             representation_factory=factory).train()
     x, g = torch.randn(1, 3, 5, *VARIANT_GRID), torch.randn(1, 2, 4, *VARIANT_GRID)
-    check_equivalent(branch, lambda m, x: m(x), _on_reference, x, g)
+    check_equivalent(branch, on_fast, on_plain, x, g)
 
 
 @pytest.mark.numerics
 @pytest.mark.parametrize("forecaster", FORECASTER_MODES)
 @pytest.mark.parametrize("representation", sorted(REPRESENTATIONS))
-def test_model_matches_reference_every_variant(representation, forecaster):
+def test_fast_model_matches_plain_every_variant(representation, forecaster):
     """The whole cpu-smoke model (world-model input, so the voxel part and heads are all there
     is; the image side has no rewrite) per representation x forecaster, training mode: its
     outputs and every parameter gradient against the plain formulas."""
@@ -364,15 +315,15 @@ def test_model_matches_reference_every_variant(representation, forecaster):
     model.voxel_net.register_forward_pre_hook(
         lambda m, args: tuple(a.to(next(m.parameters()).dtype) for a in args))
 
-    def outputs(m, _):
+    def outputs(m, _, mode="on"):
         dtype = next(m.parameters()).dtype
-        out = m({k: v.to(dtype) if torch.is_tensor(v) and v.is_floating_point() else v
-                 for k, v in batch.items()})
+        with fast_path(m, mode):
+            out = m({k: v.to(dtype) if torch.is_tensor(v) and v.is_floating_point() else v
+                     for k, v in batch.items()})
         return torch.cat([out[k].flatten() for k in sorted(out)])
 
     grad = torch.randn(outputs(model, None).numel())
-    check_equivalent(model, outputs, lambda m, x: _on_reference(lambda _: outputs(m, x), None),
-                     None, grad)
+    check_equivalent(model, outputs, lambda m, x: outputs(m, x, "off"), None, grad)
 
 
 # --------------------------------------------------------------------------- issue 12 rewrites
@@ -403,7 +354,7 @@ def test_branch_matches_stored_64ce502_reference():
 @pytest.mark.parametrize("plane_shape,z", [((5, 4, 3), 1), ((2, 4, 1), 3), ((3, 2, 2), 2)])
 def test_factored_upsample_conv_is_the_dense_one(plane_shape, z):
     """conv(trilinear_x2(plane[x, y] + line[z])) from 2-D / 1-D convs, incl. axes of size 1."""
-    from occprophet.model.factored import upsample_conv_factored
+    from occprophet.model.fast.factored import upsample_conv_factored
 
     torch.manual_seed(0)
     e, x, y = plane_shape
@@ -428,7 +379,7 @@ def test_factored_upsample_conv_is_the_dense_one(plane_shape, z):
 def test_factored_block_is_the_dense_one(norm, momentum, train, keep, factored_norm_everywhere):
     """crop(norm(conv(trilinear_x2(plane + line)))) -> act, with the norm's statistics worked
     out from the two factors: values, gradients and BatchNorm's running statistics (float64)."""
-    from occprophet.model.factored import upsample_block_factored
+    from occprophet.model.fast.factored import upsample_block_factored
 
     torch.manual_seed(0)
     block = ConvNormAct(3, 4, kernel_size=3)
@@ -473,8 +424,8 @@ def test_factored_block_is_the_dense_one(norm, momentum, train, keep, factored_n
 def test_copy_free_autograd_helpers_have_the_plain_gradients():
     """pad_high_end / pad_and_pick / crop_add / drop_leading / view_means: the values and the
     gradients of the plain ops (float64 gradcheck), whatever layout they are written in."""
-    from occprophet.model.layers import crop_add, drop_leading, pad_and_pick, pad_high_end
-    from occprophet.model.taf import view_means
+    from occprophet.model.fast.e4a import view_means
+    from occprophet.model.fast.layouts import crop_add, drop_leading, pad_and_pick, pad_high_end
 
     torch.manual_seed(0)
     x = torch.randn(2, 3, 3, 4, 5, dtype=torch.float64, requires_grad=True)
@@ -510,20 +461,22 @@ def test_copy_free_autograd_helpers_have_the_plain_gradients():
     assert grad.stride() == flat.stride()
 
 
-def test_rewrites_are_off_on_meta_so_counted_macs_stay_nominal():
-    """profiling counts on meta: the literal formulation runs there (same MACs either way)."""
+def test_fast_path_is_off_on_meta_so_counted_macs_stay_nominal():
+    """profiling counts on meta: the plain path runs there whatever the switch says (same
+    MACs), while on the CPU the fast one executes fewer."""
+    from torch.nn.attention import SDPBackend, sdpa_kernel
     from torch.utils.flop_counter import FlopCounterMode
 
-    def macs(rewrites: bool) -> int:
-        with torch.device("meta"):
-            e4a = E4A(6, 8, timesteps=3, window_size=4, channels_per_head=4,
-                      exact_rewrites=rewrites)
+    def macs(mode: str, device: str) -> int:
+        with torch.device(device):
+            e4a = E4A(6, 8, timesteps=3, window_size=4, channels_per_head=4)
             counter = FlopCounterMode(display=False)
-            with counter:
-                e4a(torch.empty(1, 3, 6, 16, 16, 5))
+            # attention on the MATH kernel, as profiling counts it (a fused one counts 0)
+            with counter, torch.no_grad(), fast_path(e4a, mode), sdpa_kernel(SDPBackend.MATH):
+                e4a(torch.zeros(1, 3, 6, 16, 16, 5))
         return counter.get_total_flops()
 
-    assert macs(True) == macs(False) > 0
+    assert macs("on", "meta") == macs("off", "meta") == macs("off", "cpu") > macs("on", "cpu") > 0
 
 
 def test_activation_checkpointing_changes_nothing_but_memory():
@@ -534,7 +487,7 @@ def test_activation_checkpointing_changes_nothing_but_memory():
     results = []
     for stages in (frozenset(), frozenset({"observer", "forecaster", "refiner"})):
         branch = ref.build_branch()
-        branch.checkpoint_stages = stages
+        branch.recompute_stages = stages
         branch.train()
         motion, grad = ref.inputs(dtype=torch.float32)
         motion.requires_grad_()
@@ -547,15 +500,15 @@ def test_activation_checkpointing_changes_nothing_but_memory():
 
 
 def test_activation_checkpointing_config_reaches_the_stages():
-    cfg = load_config("cpu-smoke", ["train.activation_checkpointing=[observer,refiner]"])
+    cfg = load_config("cpu-smoke", ["train.recompute=[observer,refiner]"])
     with torch.device("meta"):
         model, _ = build_training_model(cfg)
-    assert model.voxel_net.occupancy_branch.checkpoint_stages == {"observer", "refiner"}
-    assert model.voxel_net.flow_branch.checkpoint_stages == {"observer", "refiner"}
-    everything = load_config("cpu-smoke", ["train.activation_checkpointing=true"])
-    assert everything.train.checkpoint_stages == {"image_encoder", "lift", "observer", "forecaster",
+    assert model.voxel_net.occupancy_branch.recompute_stages == {"observer", "refiner"}
+    assert model.voxel_net.flow_branch.recompute_stages == {"observer", "refiner"}
+    everything = load_config("cpu-smoke", ["train.recompute=true"])
+    assert everything.train.recompute_stages == {"image_encoder", "lift", "observer", "forecaster",
                                                   "refiner", "heads"}
-    assert load_config("cpu-smoke").train.checkpoint_stages == frozenset()
+    assert load_config("cpu-smoke").train.recompute_stages == frozenset()
 
 
 def test_whole_model_with_every_stage_recomputed_trains_the_same():
@@ -566,7 +519,7 @@ def test_whole_model_with_every_stage_recomputed_trains_the_same():
 
     results = []
     for stages in ("false", "true"):
-        cfg = load_config("cpu-smoke", [f"train.activation_checkpointing={stages}",
+        cfg = load_config("cpu-smoke", [f"train.recompute={stages}",
                                         "loss.depth_weight=1.0"])
         torch.manual_seed(0)
         model, criterion = build_training_model(cfg)

@@ -21,7 +21,8 @@ from occprophet.sweep import (SweepPlan, SweepSettings, SweepSpecError, build_ta
                               run_sweep, to_csv, to_markdown)
 from occprophet.sweep.run import fitting_trials, trial_resources
 from occprophet.tracking import PARENT_TAG, STARTS_TAG, RunTracker
-from occprophet.train.driver import RunSpec, start_local_ray
+from occprophet.train.driver import RunSpec
+from occprophet.train.ray_env import start_local_ray
 from waiting import PATIENCE_S, exited, wait_for
 
 REPO = Path(__file__).resolve().parents[1]

@@ -16,7 +16,8 @@ from occprophet.config import load_config
 from occprophet.tracking import STARTS_TAG, find_runs
 from occprophet.tracking.runs import run_name_filter
 from occprophet.train.failures import PermanentTrainingError
-from occprophet.train.driver import RunSpec, run_training, start_local_ray, worker_env
+from occprophet.train.driver import RunSpec, run_training
+from occprophet.train.ray_env import start_local_ray, worker_env
 from waiting import PATIENCE_S, exited, wait_for
 
 # one xdist group per Ray module: its tests share one cluster, on one worker (README)

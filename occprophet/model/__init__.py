@@ -1,6 +1,6 @@
 """Models: OccProphet and the OCFNet baseline behind one builder."""
 
-from .occprophet import OccupancyForecaster, build_model
+from .occprophet import OccupancyForecastModel, build_model
 from .variants import REPRESENTATIONS
 
-__all__ = ["REPRESENTATIONS", "OccupancyForecaster", "build_model"]
+__all__ = ["REPRESENTATIONS", "OccupancyForecastModel", "build_model"]

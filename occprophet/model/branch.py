@@ -14,11 +14,12 @@ from collections.abc import Callable
 import torch
 from torch import nn
 
-from .e4a import E4A, make_e4a_factory
+from .e4a import make_e4a_factory
 from .forecaster import Forecaster
-from .layers import ConvNormAct, drop_leading, fold_time, run_checkpointed
+from .layers import ConvNormAct, fold_time, recomputed
 
-#: representation_factory(in_channels, timesteps) -> module (B, T, Cin, ...) -> (B, T, C, ...)
+#: representation_factory(in_channels, timesteps) -> module whose ``forward(x, last=None)`` maps
+#: (B, T, Cin, ...) -> (B, T, C, ...), with ``last`` only its last ``last`` frames
 RepresentationFactory = Callable[[int, int], nn.Module]
 
 
@@ -30,17 +31,17 @@ class ForecastBranch(nn.Module):
     V = repr(C, T+T')(cat_t[O_obs, F_future])[:, T:] (observed slots are discarded; with causal
     temporal attention they never see the forecast slots anyway); off: V = F_future.
     ``representation_factory=None`` means E4A with its paper defaults at width ``channels``.
-    ``checkpoint_stages`` (any of "observer", "forecaster", "refiner") are recomputed in the
-    backward pass instead of keeping their activations (``train.activation_checkpointing``).
+    ``recompute_stages`` (any of "observer", "forecaster", "refiner") are recomputed in the
+    backward pass instead of keeping their activations (``train.recompute``).
     """
 
     def __init__(self, in_channels: int, channels: int, in_frames: int, out_frames: int,
                  observer: bool = True, forecaster: str = "conditional", refiner: bool = True,
                  representation_factory: RepresentationFactory | None = None,
-                 checkpoint_stages: frozenset[str] = frozenset(),
+                 recompute_stages: frozenset[str] = frozenset(),
                  forecaster_kernel_size: int = 1) -> None:
         super().__init__()
-        self.checkpoint_stages = frozenset(checkpoint_stages)
+        self.recompute_stages = frozenset(recompute_stages)
         factory = representation_factory or make_e4a_factory(channels)
         self.in_frames, self.out_frames = in_frames, out_frames
         self.observer = (factory(in_channels, in_frames) if observer
@@ -60,10 +61,7 @@ class ForecastBranch(nn.Module):
         if self.refiner is None:
             return future
         slots = torch.cat([obs, future], dim=1)                          # (B, T+T', C, ...)
-        if isinstance(self.refiner, E4A):    # writes only the forecast slots at full resolution
-            return self._stage("refiner", self.refiner, slots, last=self.out_frames)
-        refined = self._stage("refiner", self.refiner, slots)            # (B, T+T', C, ...)
-        return drop_leading(refined, self.in_frames)                     # (B, T', C, ...)
+        return self._stage("refiner", self.refiner, slots, last=self.out_frames)  # (B, T', C, ...)
 
     def _stage(self, name: str, module: nn.Module, x: torch.Tensor, **kwargs) -> torch.Tensor:
-        return run_checkpointed(module, x, enabled=name in self.checkpoint_stages, **kwargs)
+        return recomputed(module, x, enabled=name in self.recompute_stages, **kwargs)

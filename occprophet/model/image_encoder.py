@@ -18,7 +18,7 @@ from torch import nn
 from torchvision.models.resnet import BasicBlock
 
 from ..config import Backbone
-from .layers import DeformableConv2d, run_checkpointed
+from .layers import DeformableConv2d, recomputed
 
 _RESNETS = {
     "r18": torchvision.models.resnet18,
@@ -115,8 +115,8 @@ class ResNetTrunk(nn.Module):
                     stage[index] = DeformableContextBasicBlock(block)
         kind = "bottleneck" if backbone == "r50" else "basic"
         self.level_channels = list(_LEVEL_CHANNELS[kind])
-        #: recompute each residual block in the backward pass (``activation_checkpointing``)
-        self.checkpoint_blocks = False
+        #: recompute each residual block in the backward pass (``recompute``)
+        self.recompute = False
         for param in [*self.conv1.parameters(), *self.bn1.parameters()]:
             param.requires_grad_(False)
 
@@ -138,7 +138,7 @@ class ResNetTrunk(nn.Module):
         # one residual block per recompute: the backward rebuilds one block's activations at a
         # time (a whole paper-size trunk at once would need ~8 GB); the frozen stem keeps nothing
         for block in layer:
-            x = run_checkpointed(block, x, enabled=self.checkpoint_blocks)
+            x = recomputed(block, x, enabled=self.recompute)
         return x
 
     def load_torchvision_weights(self, path: str) -> None:

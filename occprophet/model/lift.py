@@ -16,7 +16,7 @@ from torchvision.models.resnet import BasicBlock
 
 from occprophet.config import depth_bin_count
 from occprophet.geometry import frustum_points
-from occprophet.model.layers import ConvNormAct, DeformableConv2d, checkpoint_call, run_checkpointed
+from occprophet.model.layers import ConvNormAct, DeformableConv2d, recomputed_call, recomputed
 from occprophet.model.losses import depth_bin_targets, downsample_min_depth
 
 __all__ = ["CAMERA_PARAM_DIMS", "DepthNet", "LiftSplat", "camera_params", "frustum_points", "voxel_pool"]
@@ -199,7 +199,7 @@ class LiftSplat(nn.Module):
         self.out_stride = out_stride
         self.out_channels = context_channels
         #: recompute the depth net and each frame's splat in the backward pass
-        self.checkpoint = False
+        self.recompute = False
         #: place the context at the target depth (``model.lift_depth: target``) instead of the
         #: predicted distribution; the depth branch then gets no gradient, so it is frozen
         #: (DDP runs with find_unused_parameters=False)
@@ -248,9 +248,9 @@ class LiftSplat(nn.Module):
             raise ValueError(f"feature map {feat_h}x{feat_w} does not match image {self.image_size} "
                              f"at stride {self.image_size[0] // self.feat_size[0]} (expected {self.feat_size})")
         camera = camera_params(intrinsics, img_aug, cam_to_ego).reshape(batch * frames * cams, -1)
-        depth_logits, context = run_checkpointed(self.depth_net, feats.flatten(0, 2),
+        depth_logits, context = recomputed(self.depth_net, feats.flatten(0, 2),
                                                  camera.to(feats.dtype), not self.depth_from_target,
-                                                 enabled=self.checkpoint)
+                                                 enabled=self.recompute)
         if self.depth_from_target:
             if depth_target is None:
                 raise ValueError("model.lift_depth='target' needs the batch's 'depth' targets "
@@ -267,8 +267,8 @@ class LiftSplat(nn.Module):
         ).reshape(batch * frames, 1, cams * bins * feat_h * feat_w, 3)  # (B*T, 1, N*D*h*w, 3)
 
         # one frame at a time, so only one frame's outer product is alive at once (``_splat``)
-        volumes = [checkpoint_call(self._splat, depth[frame], context[frame], points[frame],
-                                   enabled=self.checkpoint)
+        volumes = [recomputed_call(self._splat, depth[frame], context[frame], points[frame],
+                                   enabled=self.recompute)
                    for frame in range(batch * frames)]  # B*T x (1, Cc, X, Y, Z)
         voxels = torch.cat(volumes, dim=0)  # (B*T, Cc, X, Y, Z)
         voxels = voxels.reshape(batch, frames, self.out_channels, *self.grid_shape)

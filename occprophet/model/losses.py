@@ -238,7 +238,7 @@ class Criterion:
     """The training loss as one object: :func:`total_loss` with the configured weights.
 
     Built from ``cfg.loss`` (:meth:`from_config`); the model never holds it.  ``needs_depth``:
-    the model must return its depth distribution (``OccupancyForecaster.return_depth``).
+    the model must return its depth distribution (``OccupancyForecastModel.return_depth``).
     """
 
     def __init__(self, weights: LossWeights = LossWeights(), depth_bins: DepthBins = DepthBins()):

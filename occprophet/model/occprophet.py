@@ -6,9 +6,9 @@ the past frames into the present frame, and six ego-motion pose channels.  They 
 voxel part, which turns that 4-D feature ``F_motion`` into future occupancy and flow:
 
 * OccProphet: two unshared branches (occupancy, flow) of Observer -> Forecaster -> Refiner,
-  each followed by its head (``DualBranchPredictor``).
+  each followed by its head (``OccProphetVoxelNet``).
 * OCFNet: 3-D ResNet encoder, per-level predictor blocks, 3-D FPN and multi-level heads
-  (``OCFNetForecaster``).
+  (``OCFNetVoxelNet``).
 
 With ``model.input: occupancy`` (the world-model setting) no image side is built: F_motion is
 made from the observed frames' ground-truth labels (``occupancy_input.py``) + the pose channels.
@@ -27,19 +27,24 @@ from ..config import IMAGE_STAGES, VOXEL_STAGES, CameraConfig, GridConfig, Model
 from ..data.batch import observed_occupancy
 from ..geometry import past_to_present, pose_channels, warp_to_present
 from .branch import ForecastBranch
+from .fast import set_fast_path
 from .heads import FlowHead, OccupancyHead
 from .image_encoder import ImageEncoder
-from .layers import batch_norm_to_group_norm, run_checkpointed
+from .layers import batch_norm_to_group_norm, recomputed
 from .lift import LiftSplat
 from .occupancy_input import OccupancyInput
-from .ocfnet import OCFNetForecaster
+from .ocfnet import OCFNetVoxelNet
 from .variants import representation_factory
 
 POSE_CHANNELS = 6
 
 
-class DualBranchPredictor(nn.Module):
-    """OccProphet's voxel part: F_motion -> {occupancy logits, flow} on the feature grid."""
+class OccProphetVoxelNet(nn.Module):
+    """OccProphet's voxel part: F_motion -> {occupancy logits, flow} on the feature grid.
+
+    Names: the whole network is :class:`OccupancyForecastModel`; its voxel part (``voxel_net``)
+    is this or :class:`.ocfnet.OCFNetVoxelNet`; *the Forecaster* is the paper's middle stage of
+    each branch (:class:`.forecaster.Forecaster`)."""
 
     def __init__(self, m: ModelConfig, in_channels: int, feature_shape: tuple[int, int, int]) -> None:
         super().__init__()
@@ -52,27 +57,27 @@ class DualBranchPredictor(nn.Module):
                                   representation_factory=factory)
 
         self.occupancy_branch, self.flow_branch = branch(), branch()
-        self.checkpoint_stages: frozenset[str] = frozenset()
+        self.recompute_stages: frozenset[str] = frozenset()
         self.occupancy_head = OccupancyHead(m.voxel_channels, m.num_classes)
         self.flow_head = FlowHead(m.voxel_channels)
 
-    def set_checkpoint_stages(self, stages: frozenset[str]) -> None:
+    def set_recompute(self, stages: frozenset[str]) -> None:
         """Recompute these of ``VOXEL_STAGES`` (the branches' stages, the heads) in the backward
         pass."""
-        self.checkpoint_stages = frozenset(stages)
+        self.recompute_stages = frozenset(stages)
         for branch in (self.occupancy_branch, self.flow_branch):
-            branch.checkpoint_stages = self.checkpoint_stages - {"heads"}
+            branch.recompute_stages = self.recompute_stages - {"heads"}
 
     def forward(self, motion: torch.Tensor) -> dict[str, torch.Tensor]:
-        heads = "heads" in self.checkpoint_stages
-        occ = run_checkpointed(self.occupancy_head, self.occupancy_branch(motion),
+        heads = "heads" in self.recompute_stages
+        occ = recomputed(self.occupancy_head, self.occupancy_branch(motion),
                                enabled=heads)                      # (B, T', K, X, Y, Z)
-        flow = run_checkpointed(self.flow_head, self.flow_branch(motion),
+        flow = recomputed(self.flow_head, self.flow_branch(motion),
                                 enabled=heads)                     # (B, T', 3, X, Y, Z)
         return {"occupancy": occ, "flow": flow}
 
 
-class OccupancyForecaster(nn.Module):
+class OccupancyForecastModel(nn.Module):
     """Surround-camera video (3 frames) -> occupancy logits and flow for T' slots.
 
     ``forward(batch)`` reads the batch contract (``occprophet.data.batch``) and returns
@@ -85,7 +90,7 @@ class OccupancyForecaster(nn.Module):
 
     Built from what the network is (model, grid, cameras); how it is trained is set by the
     training side (``occprophet.train.model_setup``): ``image_autocast``, ``return_depth`` and
-    :meth:`set_activation_checkpointing`, all off by default.
+    :meth:`set_recompute`, all off by default.
     """
 
     def __init__(self, m: ModelConfig, g: GridConfig, cameras: CameraConfig) -> None:
@@ -113,13 +118,14 @@ class OccupancyForecaster(nn.Module):
             voxel_channels = self.occupancy_input.out_channels
         motion_channels = voxel_channels + POSE_CHANNELS
         if m.architecture == "occprophet":
-            self.voxel_net = DualBranchPredictor(m, motion_channels, g.feature_shape)
+            self.voxel_net = OccProphetVoxelNet(m, motion_channels, g.feature_shape)
         else:
-            self.voxel_net = OCFNetForecaster(
+            self.voxel_net = OCFNetVoxelNet(
                 motion_channels, m.past_frames, m.output_frames, m.num_classes,
                 channels=m.ocfnet_channels, fpn_channels=m.ocfnet_fpn_channels)
         if m.voxel_norm == "group":
             batch_norm_to_group_norm(self.voxel_net)
+        set_fast_path(self, m.fast_path)
 
     def forward(self, batch: dict) -> dict[str, torch.Tensor]:
         t = self.past_frames
@@ -157,24 +163,24 @@ class OccupancyForecaster(nn.Module):
         voxels, depth = lifted if isinstance(lifted, tuple) else (lifted, None)
         return voxels.float(), depth
 
-    def set_activation_checkpointing(self, stages: frozenset[str]) -> None:
-        """Recompute these stages (``CheckpointStage`` names) in the backward pass instead of
+    def set_recompute(self, stages: frozenset[str]) -> None:
+        """Recompute these stages (``RecomputeStage`` names) in the backward pass instead of
         keeping their activations; ValueError for a stage this model does not have."""
-        missing = set(stages) - self.recompute_stages
+        missing = set(stages) - self.recomputable_stages
         if missing:
             raise ValueError(f"this model has no stage {', '.join(sorted(missing))} to recompute; "
-                             f"it has {', '.join(sorted(self.recompute_stages))}")
+                             f"it has {', '.join(sorted(self.recomputable_stages))}")
         if self.uses_cameras:
-            self.image_encoder.trunk.checkpoint_blocks = "image_encoder" in stages
-            self.lift.checkpoint = "lift" in stages
-        if isinstance(self.voxel_net, DualBranchPredictor):
-            self.voxel_net.set_checkpoint_stages(frozenset(stages) - IMAGE_STAGES)
+            self.image_encoder.trunk.recompute = "image_encoder" in stages
+            self.lift.recompute = "lift" in stages
+        if isinstance(self.voxel_net, OccProphetVoxelNet):
+            self.voxel_net.set_recompute(frozenset(stages) - IMAGE_STAGES)
 
     @property
-    def recompute_stages(self) -> frozenset[str]:
-        """The stages :meth:`set_activation_checkpointing` takes; the image side's also without
-        cameras (``activation_checkpointing: true`` names them; there is nothing to recompute)."""
-        if isinstance(self.voxel_net, DualBranchPredictor):
+    def recomputable_stages(self) -> frozenset[str]:
+        """The stages :meth:`set_recompute` takes; the image side's also without
+        cameras (``recompute: true`` names them; there is nothing to recompute)."""
+        if isinstance(self.voxel_net, OccProphetVoxelNet):
             return IMAGE_STAGES | VOXEL_STAGES
         return IMAGE_STAGES
 
@@ -195,7 +201,7 @@ class OccupancyForecaster(nn.Module):
         ]
 
 
-def build_model(model: ModelConfig, grid: GridConfig, cameras: CameraConfig) -> OccupancyForecaster:
+def build_model(model: ModelConfig, grid: GridConfig, cameras: CameraConfig) -> OccupancyForecastModel:
     """The one public model builder: OccProphet or OCFNet, per ``model`` (``cfg.model``), on
     ``cfg.grid`` seen by ``cfg.cameras``."""
-    return OccupancyForecaster(model, grid, cameras)
+    return OccupancyForecastModel(model, grid, cameras)

@@ -230,7 +230,7 @@ class OCFNetBranch(nn.Module):
         return out.reshape(b, self.out_frames, *out.shape[1:])
 
 
-class OCFNetForecaster(nn.Module):
+class OCFNetVoxelNet(nn.Module):
     """OCFNet's voxel part: two unshared branches (occupancy, flow) on the same ``F_motion``.
 
     Args:

@@ -195,7 +195,8 @@ class BEVStyle(nn.Module):
         self.unet = PlaneUNet(embed_dims * z, embed_dims * z, self.widths, timesteps,
                               window_size, channels_per_head, fuse_top)
 
-    def forward(self, feats: torch.Tensor) -> torch.Tensor:
+    def forward(self, feats: torch.Tensor, last: int | None = None) -> torch.Tensor:
+        """(B, T, Cin, X, Y, Z) -> (B, T, C, X, Y, Z); with ``last``, its last ``last`` frames."""
         if feats.shape[-1] != self.feature_shape[2]:
             raise ValueError(f"BEVStyle folds Z={self.feature_shape[2]} height bins into "
                              f"channels (feature_shape {self.feature_shape}), got grid "
@@ -206,7 +207,8 @@ class BEVStyle(nn.Module):
         bev = q.permute(0, 1, 4, 2, 3).reshape(b, t, c * nz, nx, ny)         # (B, T, C*Z, X, Y)
         bev = self.unet(bev)                                                 # (B, T, C*Z, X, Y)
         out = bev.reshape(bt, c, nz, nx, ny).permute(0, 1, 3, 4, 2) + q      # (BT, C, X, Y, Z)
-        return out.reshape(b, t, c, nx, ny, nz)
+        out = out.reshape(b, t, c, nx, ny, nz)
+        return out if last is None else out[:, t - last:]
 
 
 class TPVStyle(nn.Module):
@@ -230,7 +232,8 @@ class TPVStyle(nn.Module):
             name: PlaneUNet(embed_dims, embed_dims, self.widths, timesteps, window_size,
                             channels_per_head, fuse_top) for name in ("xy", "xz", "yz")})
 
-    def forward(self, feats: torch.Tensor) -> torch.Tensor:
+    def forward(self, feats: torch.Tensor, last: int | None = None) -> torch.Tensor:
+        """(B, T, Cin, X, Y, Z) -> (B, T, C, X, Y, Z); with ``last``, its last ``last`` frames."""
         x, b, t = fold_time(feats)                                           # (BT, Cin, X, Y, Z)
         q = self.in_proj(x)                                                  # (BT, C, X, Y, Z)
         bt, c, nx, ny, nz = q.shape
@@ -238,7 +241,8 @@ class TPVStyle(nn.Module):
         xz = self.planes["xz"](q.mean(dim=3).view(b, t, c, nx, nz)).flatten(0, 1)
         yz = self.planes["yz"](q.mean(dim=2).view(b, t, c, ny, nz)).flatten(0, 1)
         out = q + xy[..., None] + xz[:, :, :, None, :] + yz[:, :, None, :, :]   # (BT, C, X, Y, Z)
-        return out.reshape(b, t, c, nx, ny, nz)
+        out = out.reshape(b, t, c, nx, ny, nz)
+        return out if last is None else out[:, t - last:]
 
 
 def _factory(cls: type[nn.Module], embed_dims: int, downsample_layers: int,

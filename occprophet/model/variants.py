@@ -29,14 +29,6 @@ assert set(REPRESENTATIONS) == set(get_args(Representation)), \
 
 def representation_factory(m: ModelConfig, feature_shape: tuple[int, int, int],
                            ) -> Callable[[int, int], nn.Module]:
-    """``factory(in_channels, timesteps)`` for the configured representation style.
-
-    The planar styles fold one grid axis into channels, so they need the feature grid shape;
-    E4A works at any size.
-    """
-    common = dict(embed_dims=m.voxel_channels, downsample_layers=m.downsample_layers,
-                  in_proj_kernel_size=m.in_proj_kernel_size, window_size=m.window_size,
-                  channels_per_head=m.channels_per_head, height_kernel_size=m.height_kernel_size)
-    if m.representation == "e4a":
-        return make_e4a_factory(**common)
-    return REPRESENTATIONS[m.representation](**common, feature_shape=feature_shape)
+    """``factory(in_channels, timesteps)`` for the configured representation style (the planar
+    styles fold one grid axis into channels, so every factory is given the feature grid)."""
+    return REPRESENTATIONS[m.representation](**m.representation_args, feature_shape=feature_shape)

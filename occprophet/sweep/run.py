@@ -28,7 +28,8 @@ from ..storage import check_storage, join, list_names, read_text, resolve_storag
 from ..tracking import PARENT_TAG, RunTracker, check_tracking, find_runs, resolve_tracking_uri
 from ..train.preflight import check_data
 from ..train.resources import MOCK_GPU, format_resources, worker_resources
-from ..train.driver import RunSpec, build_trainer, init_ray, worker_env
+from ..train.driver import RunSpec, build_trainer
+from ..train.ray_env import init_ray, worker_env
 from ..train.run_spec import TRACKING_ERROR_KEY, WORKER_FIELDS
 from .report import build_table, publish_table
 from .spec import Resources, SweepPlan, SweepSpecError
@@ -225,8 +226,9 @@ def run_sweep(plan: SweepPlan, settings: SweepSettings) -> dict[str, Any]:
     spec = plan.spec
     name = settings.name or plan.default_name()
     uri = resolve_tracking_uri(settings.run.get("tracking_uri"))
+    workers = settings.trial_run(spec.resources).workers
     for cfg in _variant_configs(plan):  # on the driver, before Ray starts
-        check_data(cfg)
+        check_data(cfg, workers)
     check_tracking(uri)
     check_storage(settings.storage)  # a bucket's credentials and endpoint too, before Ray starts
     storage = resolve_storage(settings.storage)

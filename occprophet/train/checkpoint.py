@@ -24,12 +24,14 @@ STATE_FILE, WEIGHTS_FILE, META_FILE = "state.pt", "weights.pt", "meta.json"
 _ARCHITECTURE_GROUPS = ("grid", "cameras", "model")
 #: keys of those groups that set where the initial weights come from, not what the network is
 _INIT_KEYS = ("model.pretrained", "model.voxel_init")
+#: and how the network executes (the same function either way)
+_EXECUTION_KEYS = ("model.fast_path",)
 
 
 def architecture_fingerprint(cfg: Config) -> dict[str, Any]:
     flat = cfg.to_flat_dict()
     return {k: v for k, v in flat.items() if k.split(".")[0] in _ARCHITECTURE_GROUPS
-            and k not in _INIT_KEYS}
+            and k not in _INIT_KEYS + _EXECUTION_KEYS}
 
 
 def digest(values: dict[str, Any]) -> str:
@@ -97,3 +99,14 @@ def read_checkpoint_meta(directory: str | Path) -> tuple[dict[str, Any], Path]:
         raise CheckpointError(f"checkpoint {directory} has format {meta.get('format')!r}; "
                               f"this version reads format {CHECKPOINT_FORMAT}")
     return meta, state_path
+
+
+def write_meta(directory: Path, cfg: Config, step: int, epoch: int, world_size: int,
+               extra_meta: dict[str, Any] | None = None) -> None:
+    """``meta.json`` of a checkpoint: where the run was, its architecture, its whole config."""
+    fingerprint = architecture_fingerprint(cfg)
+    meta = {"format": CHECKPOINT_FORMAT, "step": step, "epoch": epoch, "preset": cfg.preset,
+            "world_size": world_size, "architecture_digest": digest(fingerprint),
+            "architecture": fingerprint, "config": cfg.model_dump(mode="json"),
+            **(extra_meta or {})}
+    (Path(directory) / META_FILE).write_text(json.dumps(meta, indent=1))

@@ -2,7 +2,7 @@
 and the device settings a training process runs with.
 
 The model is built from what the network is (``cfg.model``, ``cfg.grid``, ``cfg.cameras``);
-``cfg.loss`` and ``cfg.train``'s ``precision`` / ``activation_checkpointing`` / ``tf32`` /
+``cfg.loss`` and ``cfg.train``'s ``precision`` / ``recompute`` / ``tf32`` /
 ``cudnn_benchmark`` reach it only here.
 """
 
@@ -11,7 +11,7 @@ from __future__ import annotations
 import torch
 
 from ..config import Config, TrainConfig
-from ..model import OccupancyForecaster, build_model
+from ..model import OccupancyForecastModel, build_model
 from ..model.losses import Criterion
 
 #: ``train.precision`` -> autocast dtype of the image side (fp32: none)
@@ -35,21 +35,21 @@ def apply_device_settings(t: TrainConfig) -> dict[str, str | bool]:
     return {**state, "cudnn_benchmark": conv.benchmark}
 
 
-def prepare_for_training(model: OccupancyForecaster, cfg: Config) -> Criterion:
+def prepare_for_training(model: OccupancyForecastModel, cfg: Config) -> Criterion:
     """Set ``model`` up as ``cfg.train`` trains it and return ``cfg.loss``'s criterion.
 
-    The image side runs under autocast at ``train.precision``, ``train.activation_checkpointing``
+    The image side runs under autocast at ``train.precision``, ``train.recompute``
     names the stages recomputed in the backward pass, and the model returns its depth
     distribution when the criterion supervises it.
     """
     criterion = Criterion.from_config(cfg.loss, cfg.model)
     model.image_autocast = AUTOCAST_DTYPES.get(cfg.train.precision)
-    model.set_activation_checkpointing(cfg.train.checkpoint_stages)
+    model.set_recompute(cfg.train.recompute_stages)
     model.return_depth = criterion.needs_depth
     return criterion
 
 
-def build_training_model(cfg: Config) -> tuple[OccupancyForecaster, Criterion]:
+def build_training_model(cfg: Config) -> tuple[OccupancyForecastModel, Criterion]:
     """(model, criterion) of ``cfg``, the model prepared as :func:`prepare_for_training` says."""
     model = build_model(cfg.model, cfg.grid, cfg.cameras)
     return model, prepare_for_training(model, cfg)

@@ -1,20 +1,20 @@
-"""The training loop's state and steps, independent of Ray.
+"""The training loop, independent of Ray.
 
 :class:`TrainRunner` owns everything a checkpoint must hold (model, optimizer, scheduler, grad
-scaler, step, epoch, best score, every rank's RNG state) and the two operations of the loop:
-``train_step`` and ``validate``.  ``occprophet.train.worker`` drives it inside Ray Train workers;
-tests drive it directly.
+scaler, step, epoch, best score, every rank's RNG state) and the loop itself (:meth:`run`): the
+steps, the logging and validation cadence and the best-score bookkeeping.  What happens at a
+log line or a validation (printing, MLflow, ``ray.train.report`` with a checkpoint) is the
+caller's :class:`LoopEvents`: ``occprophet.train.worker`` inside Ray Train workers, tests without.
 """
 
 from __future__ import annotations
 
-import json
 import math
 import random
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -24,15 +24,15 @@ from ..config import Config
 from ..data import build_dataset, collate
 from ..data.batch import to_device
 from ..data.sampler import ShardedEpochSampler
-from ..metric_keys import SCORE_METRIC, VAL, VAL_LOSS, VAL_LOSS_OCCUPANCY  # noqa: F401 - SCORE_METRIC: its old home
+from ..metric_keys import SCORE_METRIC, VAL, VAL_LOSS, VAL_LOSS_OCCUPANCY
 from ..scoring import MODEL, score
 from ..storage import local_copy
-from .checkpoint import (  # noqa: F401 - CHECKPOINT_FORMAT, read_checkpoint: their old home
-    CHECKPOINT_FORMAT, META_FILE, STATE_FILE, WEIGHTS_FILE, architecture_fingerprint, digest,
-    read_checkpoint,
+from .checkpoint import (  # noqa: F401 - read_checkpoint: its old home
+    CHECKPOINT_FORMAT, STATE_FILE, WEIGHTS_FILE, read_checkpoint, write_meta,
 )
 from .errors import CheckpointError
 from .model_setup import build_training_model
+from .preflight import check_batches_per_worker
 from .voxel_init import init_voxel_net
 from .optim import build_optimizer, build_scheduler, class_weight_at
 
@@ -43,6 +43,33 @@ class LoopState:
     best_score: float = -math.inf
     best_step: int = -1
     history: list[dict[str, float]] = field(default_factory=list)  # validation results
+
+
+@dataclass
+class Validation:
+    """One validation of :meth:`TrainRunner.run`: the step's training stats, the validation
+    values (``val/*``), the first sequence's forecast when asked, and whether ``score`` (the
+    ~IoU_f GMO) is the run's best so far."""
+
+    step: int
+    stats: dict[str, float]
+    values: dict[str, Any]
+    example: dict | None
+    score: float
+    improved: bool
+
+
+class LoopEvents(Protocol):
+    """What the caller of :meth:`TrainRunner.run` does at its log lines and validations."""
+
+    def logged(self, step: int, stats: dict[str, float], rates: dict[str, float],
+               eta_s: float, validating: bool) -> None:
+        """Every ``train.log_every`` steps and at the last; ``validating``: a validation of
+        this step follows."""
+
+    def validated(self, validation: Validation) -> None:
+        """Every ``val_every`` steps and at the last, after the best score was updated (the
+        caller checkpoints here)."""
 
 
 def rng_state(device: torch.device) -> dict[str, Any]:
@@ -66,6 +93,27 @@ def set_rng_state(state: dict[str, Any], device: torch.device) -> None:
         torch.cuda.set_rng_state(state["cuda"], device)
 
 
+def seed_every_generator(seed: int) -> None:
+    """torch's (every device's), NumPy's and Python's generators from one seed."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+
+
+def make_loader(cfg: Config, dataset, sampler, batch_size: int, epoch: int,
+                device: torch.device) -> torch.utils.data.DataLoader:
+    """A DataLoader of ``dataset`` in ``sampler``'s order, with its own generator: a new
+    iterator must not draw from the global RNG (dropout), or a run restored mid-epoch would
+    diverge from the uninterrupted one."""
+    workers = cfg.data.num_workers
+    generator = torch.Generator().manual_seed(cfg.train.seed + 7919 * epoch)
+    return torch.utils.data.DataLoader(
+        dataset, batch_size=batch_size, sampler=sampler, num_workers=workers,
+        collate_fn=collate, drop_last=True, persistent_workers=False, generator=generator,
+        pin_memory=device.type == "cuda",
+        prefetch_factor=cfg.data.prefetch_factor if workers else None)
+
+
 def schedule_steps(t, samples_per_rank: int) -> tuple[int, int, int]:
     """(steps per epoch, total steps, steps between validations) of a run."""
     steps_per_epoch = samples_per_rank // t.batch_size
@@ -73,12 +121,8 @@ def schedule_steps(t, samples_per_rank: int) -> tuple[int, int, int]:
 
 
 class TrainRunner:
-    """One worker's share of a training run.
-
-    ``wrap`` turns the bare model into its distributed form (DDP through Ray's
-    ``prepare_model``); the bare model stays reachable as ``self.model`` for validation,
-    parameter groups and checkpoints.
-    """
+    """One worker's share of a training run.  ``wrap`` makes the bare model (``self.model``:
+    validation, parameter groups, checkpoints) distributed (DDP, Ray's ``prepare_model``)."""
 
     def __init__(self, cfg: Config, device: torch.device | str = "cpu", wrap=None) -> None:
         self.cfg = cfg
@@ -91,22 +135,17 @@ class TrainRunner:
         #: what ``model.voxel_init`` loaded (two-stage training), None without it
         self.voxel_init = init_voxel_net(self.model, cfg)
         if self.world_size > 1 and self.device.type == "cuda":
-            # SyncBN as upstream; torch supports it on GPUs only, so CPU (gloo) DDP keeps
-            # per-worker BatchNorm statistics
+            # SyncBN as upstream (GPUs only: CPU DDP keeps per-worker BatchNorm statistics)
             self.model = torch.nn.SyncBatchNorm.convert_sync_batchnorm(self.model)
         self.model.to(self.device)
         self.net = wrap(self.model) if wrap else self.model
-        torch.manual_seed(t.seed + 1000 * self.rank)
-        np.random.seed((t.seed + 1000 * self.rank) % 2**32)
-        random.seed(t.seed + 1000 * self.rank)
+        seed_every_generator(t.seed + 1000 * self.rank)
 
         self.train_set = build_dataset(cfg, "train")
         self.val_set = build_dataset(cfg, "val")
         self.sampler = ShardedEpochSampler(len(self.train_set), self.rank, self.world_size,
                                            seed=t.seed, shuffle=True, drop_last=True)
-        if self.sampler.per_rank < t.batch_size:
-            raise ValueError(f"train split has {len(self.train_set)} sequences: fewer than "
-                             f"{t.batch_size} per worker for {self.world_size} workers")
+        check_batches_per_worker(len(self.train_set), self.world_size, t.batch_size)
         self.steps_per_epoch, self.total_steps, self.val_every = schedule_steps(
             t, self.sampler.per_rank)
 
@@ -118,17 +157,6 @@ class TrainRunner:
 
     # --------------------------------------------------------------------------- data
 
-    def _loader(self, dataset, sampler, batch_size: int) -> torch.utils.data.DataLoader:
-        workers = self.cfg.data.num_workers
-        # its own generator: a new iterator must not draw from the global RNG (dropout), or a
-        # run restored mid-epoch would diverge from the uninterrupted one
-        generator = torch.Generator().manual_seed(self.cfg.train.seed + 7919 * self.state.epoch)
-        return torch.utils.data.DataLoader(
-            dataset, batch_size=batch_size, sampler=sampler, num_workers=workers,
-            collate_fn=collate, drop_last=True, persistent_workers=False, generator=generator,
-            pin_memory=self.device.type == "cuda",
-            prefetch_factor=self.cfg.data.prefetch_factor if workers else None)
-
     def next_batch(self) -> dict:
         """The next training batch; epochs roll over, and a restored run continues mid-epoch."""
         while True:
@@ -137,13 +165,54 @@ class TrainRunner:
                 self.sampler.set_position(self.state.epoch, done_in_epoch * self.cfg.train.batch_size)
                 if hasattr(self.train_set, "set_epoch"):  # epoch-seeded augmentation (Cam4DOcc)
                     self.train_set.set_epoch(self.state.epoch)
-                self._epoch_iter = iter(self._loader(self.train_set, self.sampler,
-                                                     self.cfg.train.batch_size))
+                self._epoch_iter = iter(make_loader(self.cfg, self.train_set, self.sampler,
+                                                    self.cfg.train.batch_size, self.state.epoch,
+                                                    self.device))
             try:
                 return next(self._epoch_iter)
             except StopIteration:
                 self.state.epoch += 1
                 self._epoch_iter = None
+
+    # --------------------------------------------------------------------------- the loop
+
+    def validates_at(self, step: int) -> bool:
+        return step % self.val_every == 0 or step == self.total_steps
+
+    def logs_at(self, step: int) -> bool:
+        return step % self.cfg.train.log_every == 0 or step == self.total_steps
+
+    def run(self, events: LoopEvents, keep_example: bool = False) -> None:
+        """Train from the current step to ``total_steps``, telling ``events`` at each log line
+        and validation; ``keep_example``: validations keep a forecast to draw."""
+        t = self.cfg.train
+        watch, started, first_step = Stopwatch(), time.perf_counter(), self.state.step
+        while self.state.step < self.total_steps:
+            t0 = time.perf_counter()
+            batch = self.next_batch()
+            t1 = time.perf_counter()
+            stats = self.train_step(batch)
+            watch.add(t1 - t0, time.perf_counter() - t0)
+            step = self.state.step
+            if self.logs_at(step):
+                done = step - first_step
+                eta = (time.perf_counter() - started) / max(done, 1) * (self.total_steps - step)
+                events.logged(step, stats, watch.rates(t.batch_size, self.world_size), eta,
+                              self.validates_at(step))
+                watch = Stopwatch()
+            if self.validates_at(step):
+                events.validated(self.validate_and_record(stats, keep_example))
+
+    def validate_and_record(self, stats: dict[str, float], keep_example: bool = False) -> Validation:
+        """:meth:`validate`, then the best score, its step and the history updated."""
+        values, example = self.validate(keep_example=keep_example)
+        step, score = self.state.step, values.get(SCORE_METRIC, float("nan"))
+        improved = score == score and score > self.state.best_score
+        if improved:
+            self.state.best_score, self.state.best_step = score, step
+        self.state.history.append({"step": step, **{k: v for k, v in values.items()
+                                                     if isinstance(v, float) and v == v}})
+        return Validation(step, stats, values, example, score, improved)
 
     # --------------------------------------------------------------------------- steps
 
@@ -188,7 +257,8 @@ class TrainRunner:
         sampler = ShardedEpochSampler(limit, self.rank, self.world_size, shuffle=False)
         class_weight = class_weight_at(self.state.step, self.total_steps, self.cfg.loss)
         # the bare model: no DDP hooks needed without backward
-        scores = score(self.cfg, zip(sampler, self._loader(self.val_set, sampler, 1)), [MODEL],
+        loader = make_loader(self.cfg, self.val_set, sampler, 1, self.state.epoch, self.device)
+        scores = score(self.cfg, zip(sampler, loader), [MODEL],
                        model=self.model, device=self.device, keep_example=keep_example,
                        criterion=lambda out, batch: self.criterion(out, batch, class_weight))
         scores.reduce_()
@@ -218,7 +288,8 @@ class TrainRunner:
         if self.rank == 0:
             directory.mkdir(parents=True, exist_ok=True)
             torch.save(state, directory / STATE_FILE)
-            self._write_meta(directory, extra_meta)
+            write_meta(directory, self.cfg, self.state.step, self.state.epoch, self.world_size,
+                   extra_meta)
         return directory
 
     def save_weights(self, directory: str | Path, extra_meta: dict[str, Any] | None = None) -> Path:
@@ -226,16 +297,9 @@ class TrainRunner:
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
         torch.save(self.model.state_dict(), directory / WEIGHTS_FILE)
-        self._write_meta(directory, extra_meta)
+        write_meta(directory, self.cfg, self.state.step, self.state.epoch,
+                       self.world_size, extra_meta)
         return directory
-
-    def _write_meta(self, directory: Path, extra_meta: dict[str, Any] | None) -> None:
-        fingerprint = architecture_fingerprint(self.cfg)
-        meta = {"format": CHECKPOINT_FORMAT, "step": self.state.step, "epoch": self.state.epoch,
-                "preset": self.cfg.preset, "world_size": self.world_size,
-                "architecture_digest": digest(fingerprint), "architecture": fingerprint,
-                "config": self.cfg.model_dump(mode="json"), **(extra_meta or {})}
-        (directory / META_FILE).write_text(json.dumps(meta, indent=1))
 
     def restore(self, directory: str | Path) -> dict[str, Any]:
         """Load a checkpoint written by :meth:`save`; refuse incompatible or unreadable ones."""

@@ -27,14 +27,6 @@ from .errors import CheckpointError
 from .checkpoint import architecture_diff, read_checkpoint, read_checkpoint_meta
 
 VOXEL_PREFIX = "voxel_net."
-#: what the voxel part is (``model.*``): it must be the same network in both stages
-_VOXEL_KEYS = ("architecture", "past_frames", "future_frames", "num_classes", "voxel_norm")
-_VOXEL_KEYS_OF = {
-    "occprophet": ("voxel_channels", "representation", "observer", "forecaster",
-                   "forecaster_kernel_size", "refiner", "downsample_layers", "window_size",
-                   "channels_per_head", "height_kernel_size", "in_proj_kernel_size"),
-    "ocfnet": ("ocfnet_channels", "ocfnet_fpn_channels"),
-}
 
 Shape = tuple[int, ...]
 
@@ -72,8 +64,7 @@ def _shape(shape: Shape | None) -> str:
 def voxel_mismatch(meta: dict[str, Any], cfg: Config) -> list[str]:
     """``"model.KEY: checkpoint A vs config B"`` for each voxel-part key on which the checkpoint's
     meta and ``cfg`` differ."""
-    keys = _VOXEL_KEYS + _VOXEL_KEYS_OF.get(cfg.model.architecture, ())
-    return architecture_diff(meta, cfg, tuple(f"model.{k}" for k in keys))
+    return architecture_diff(meta, cfg, tuple(f"model.{k}" for k in cfg.model.voxel_part_fields))
 
 
 def _grid_note(meta: dict[str, Any], cfg: Config) -> str | None:

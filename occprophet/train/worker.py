@@ -10,7 +10,6 @@ from __future__ import annotations
 import logging
 import sys
 import tempfile
-import time
 from typing import Any
 
 import ray.train
@@ -24,7 +23,7 @@ from ..metric_keys import BEST_SCORE, BEST_STEP, GMO_KEYS, SCORE_METRIC, TRAIN, 
 from .model_setup import apply_device_settings
 from .resources import format_resources
 from .run_spec import RUN_ID_KEY, TRACKING_ERROR_KEY, RunSpec
-from .steps import Stopwatch, TrainRunner
+from .steps import TrainRunner, Validation
 
 
 def train_loop_per_worker(config: dict[str, Any]) -> None:
@@ -119,74 +118,56 @@ class WorkerLoop:
     # ------------------------------------------------------------------------------------
 
     def _train(self) -> None:
-        r, t = self.runner, self.cfg.train
-        total = r.total_steps
+        r = self.runner
         if self.resumed_from is not None:
-            self._say(f"resumed from step {self.resumed_from}/{total}")
+            self._say(f"resumed from step {self.resumed_from}/{r.total_steps}")
         else:
-            self._say(f"training {self.cfg.preset}: {total} steps, {r.steps_per_epoch} steps/epoch, "
-                      f"{self.world_size} worker(s) on {self.device}")
+            self._say(f"training {self.cfg.preset}: {r.total_steps} steps, {r.steps_per_epoch} "
+                      f"steps/epoch, {self.world_size} worker(s) on {self.device}")
             for line in r.voxel_init.lines() if r.voxel_init else ():
                 self._say(line)
-        watch, started = Stopwatch(), time.perf_counter()
-        first_step = r.state.step
-        while r.state.step < total:
-            t0 = time.perf_counter()
-            batch = r.next_batch()
-            t1 = time.perf_counter()
-            stats = r.train_step(batch)
-            watch.add(t1 - t0, time.perf_counter() - t0)
-            step = r.state.step
-            if step % t.log_every == 0 or step == total:
-                rates = watch.rates(t.batch_size, self.world_size)
-                done = step - first_step
-                eta = (time.perf_counter() - started) / max(done, 1) * (total - step)
-                metrics = {TRAIN + k: v for k, v in stats.items()}
-                metrics.update(rates)
-                metrics.update({"epoch": r.state.epoch, "step": step,
-                                "perf/peak_memory_mb": peak_memory_mb(self.device)})
-                self._say(f"step {step}/{total}  loss {stats['loss']:.4f}  "
-                          f"lr {stats['lr']:.2e}  {rates.get('perf/step_time_s', 0):.2f} s/step  "
-                          f"data {100 * rates.get('perf/data_wait_fraction', 0):.0f}%  ETA {eta:.0f} s")
-                if self.tracker is not None:
-                    self.tracker.log_metrics(metrics, step)
-                if step % r.val_every != 0 and step != total:
-                    self._report(metrics)
-                watch = Stopwatch()
-            if step % r.val_every == 0 or step == total:
-                self._validate_and_checkpoint(stats)
-        self._finish()
+        r.run(self, keep_example=self.rank == 0 and self.cfg.train.figures)
+        self._say(f"finished: {r.state.step} steps, best ~IoU_f GMO {r.state.best_score:.2f} "
+                  f"at step {r.state.best_step}")
 
-    def _validate_and_checkpoint(self, stats: dict[str, float]) -> None:
-        r, t = self.runner, self.cfg.train
-        step = r.state.step
-        values, example = r.validate(keep_example=self.rank == 0 and t.figures)
-        score = values.get(SCORE_METRIC, float("nan"))
-        improved = score == score and score > r.state.best_score
-        if improved:
-            r.state.best_score, r.state.best_step = score, step
-        r.state.history.append({"step": step, **{k: v for k, v in values.items()
-                                                  if isinstance(v, float) and v == v}})
-        values.update({"step": step, "epoch": r.state.epoch})
+    # LoopEvents: what this worker does at the runner's log lines and validations
+
+    def logged(self, step: int, stats: dict[str, float], rates: dict[str, float], eta_s: float,
+               validating: bool) -> None:
+        metrics = {TRAIN + k: v for k, v in stats.items()}
+        metrics.update(rates)
+        metrics.update({"epoch": self.runner.state.epoch, "step": step,
+                        "perf/peak_memory_mb": peak_memory_mb(self.device)})
+        self._say(f"step {step}/{self.runner.total_steps}  loss {stats['loss']:.4f}  "
+                  f"lr {stats['lr']:.2e}  {rates.get('perf/step_time_s', 0):.2f} s/step  "
+                  f"data {100 * rates.get('perf/data_wait_fraction', 0):.0f}%  ETA {eta_s:.0f} s")
+        if self.tracker is not None:
+            self.tracker.log_metrics(metrics, step)
+        if not validating:         # a validation's report carries this step's stats
+            self._report(metrics)
+
+    def validated(self, v: Validation) -> None:
+        r, step = self.runner, v.step
+        values = {**v.values, "step": step, "epoch": r.state.epoch}
         if r.state.best_step >= 0:
             values.update({BEST_SCORE: r.state.best_score, BEST_STEP: r.state.best_step})
-        self._say(f"validation at step {step}: ~IoU_f GMO {score:.2f}  IoU_c "
+        self._say(f"validation at step {step}: ~IoU_f GMO {v.score:.2f}  IoU_c "
                   f"{values.get(VAL + GMO_KEYS['iou_c'], float('nan')):.2f}  IoU_f "
                   f"{values.get(VAL + GMO_KEYS['iou_f'], float('nan')):.2f}  "
                   f"val loss {values[VAL_LOSS]:.4f}")
-        if improved and self.tracker is not None:  # weights only: what evaluation needs
+        if v.improved and self.tracker is not None:  # weights only: what evaluation needs
             with tempfile.TemporaryDirectory() as best:
-                r.save_weights(best, extra_meta={"metrics": {SCORE_METRIC: score}})
+                r.save_weights(best, extra_meta={"metrics": {SCORE_METRIC: v.score}})
                 self.tracker.log_checkpoint(best, artifact_path="best_checkpoint")
         if self.tracker is not None:
             self.tracker.log_metrics(values, step)
-            if example is not None:
-                self._log_example(example, step)
+            if v.example is not None:
+                self._log_example(v.example, step)
         with tempfile.TemporaryDirectory() as tmp:
-            r.save(tmp, extra_meta={"metrics": {k: v for k, v in values.items()
-                                                if isinstance(v, (int, float))}})
+            r.save(tmp, extra_meta={"metrics": {k: x for k, x in values.items()
+                                                if isinstance(x, (int, float))}})
             checkpoint = ray.train.Checkpoint.from_directory(tmp) if self.rank == 0 else None
-            self._report({**{TRAIN + k: v for k, v in stats.items()}, **values},
+            self._report({**{TRAIN + k: x for k, x in v.stats.items()}, **values},
                          checkpoint=checkpoint, checkpoint_dir_name=f"checkpoint_step={step:07d}")
 
     def _report(self, metrics: dict[str, Any], **kwargs: Any) -> None:
@@ -206,8 +187,3 @@ class WorkerLoop:
         fig = forecast_figure(example["pred"].numpy(), example["target"].numpy(), names,
                               title=f"{example['sequence_id']} at step {step}")
         self.tracker.log_figure(fig, f"forecasts/step_{step:07d}.png")
-
-    def _finish(self) -> None:
-        r = self.runner
-        self._say(f"finished: {r.state.step} steps, best ~IoU_f GMO {r.state.best_score:.2f} "
-                  f"at step {r.state.best_step}")
