@@ -2,7 +2,7 @@
 variants interleaved in one run, every measurement in a fresh subprocess.
 
     occprophet profile --measure --part voxel-branch --preset paper-nuscenes --repeat 3 \\
-        --compare-ref ce62ef8
+        --compare-ref main~1
     occprophet profile --measure --part model --preset cpu-demo --repeat 5 \\
         --compare-set train.recompute=true
 

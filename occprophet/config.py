@@ -208,6 +208,12 @@ class ModelConfig(_Strict):
         """The representation factory's arguments (``REPRESENTATION_ARGS``) of this config."""
         return {arg: getattr(self, field) for field, arg in REPRESENTATION_ARGS.items()}
 
+    @field_validator("fast_path", mode="before")
+    @classmethod
+    def _fast_path_words(cls, value: Any) -> Any:
+        # YAML (and --set) read on / off as booleans
+        return {True: "on", False: "off"}.get(value, value) if isinstance(value, bool) else value
+
     @field_validator("voxel_init")
     @classmethod
     def _absolute_voxel_init(cls, path: str | None) -> str | None:

@@ -31,6 +31,13 @@ _HALF = (torch.float16, torch.bfloat16)
 _AUTOCAST_DEVICES = ("cpu", "cuda", "xpu", "hpu", "mps")
 
 
+def autocast_off(like: torch.Tensor):
+    """A context with autocast off on ``like``'s device (nothing to turn off on ``meta``)."""
+    if like.device.type in _AUTOCAST_DEVICES:
+        return torch.autocast(like.device.type, enabled=False)
+    return contextlib.nullcontext()
+
+
 def fp32_geometry(fn):
     """Run ``fn`` with autocast off on the device of its first tensor argument, its fp16 /
     bf16 tensor arguments in fp32 (fp32 and fp64 ones as they are)."""
@@ -40,9 +47,7 @@ def fp32_geometry(fn):
         first = next(a for a in args if isinstance(a, torch.Tensor))
         args = [a.float() if isinstance(a, torch.Tensor) and a.dtype in _HALF else a
                 for a in args]
-        off = (torch.autocast(first.device.type, enabled=False)
-               if first.device.type in _AUTOCAST_DEVICES else contextlib.nullcontext())
-        with off:
+        with autocast_off(first):
             return fn(*args, **kwargs)
 
     return exact

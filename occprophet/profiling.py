@@ -10,8 +10,9 @@ What is counted: every convolution (incl. transposed and deformable), linear lay
 einsum and attention, and the Forecaster's dynamic conv.  Not counted (as in mmcv): voxel
 pooling, grid_sample warping, interpolation, norms and activations.  Unlike mmcv, attention is
 counted in full, which makes our totals slightly larger than an mmcv count of the same model.
-The counts are the architecture's nominal MACs: E4A's exact rewrites (``E4A.exact_rewrites``,
-which skip most of the decoder's 3-D conv work at run time) are off on the meta device.  For
+The counts are the architecture's nominal MACs: the fast path (``model.fast_path``,
+:mod:`occprophet.model.fast`, which skips most of the decoder's 3-D conv work at run time) is
+off on the meta device.  For
 timings of the executed model use ``occprophet.benchmark`` (``profile --measure --part``).
 """
 

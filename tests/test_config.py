@@ -64,3 +64,22 @@ def test_allowed_values_and_flat_dict():
     assert allowed_values("model.representation") == ("e4a", "bev", "tpv")
     flat = load_config("cpu-smoke").to_flat_dict()
     assert flat["model.backbone"] == "r18" and "train.lr" in flat and "grid.lower" in flat
+
+
+def test_renamed_recompute_key_still_reads_and_fast_path_takes_yaml_words():
+    from occprophet.config import Config, ConfigError, load_config
+
+    old = load_config("cpu-smoke", ["train.activation_checkpointing=[observer,refiner]"])
+    assert old.train.recompute == ["observer", "refiner"]
+    assert old.train.recompute_stages == {"observer", "refiner"}
+    tree = load_config("cpu-smoke").model_dump(mode="json")
+    tree["train"]["activation_checkpointing"] = True
+    del tree["train"]["recompute"]                 # a checkpoint's meta config from before
+    assert Config.model_validate(tree).train.recompute is True
+    tree["train"]["recompute"] = False
+    with pytest.raises(ValueError, match="train.activation_checkpointing and train.recompute both"):
+        Config.model_validate(tree)
+    assert load_config("cpu-smoke", ["model.fast_path=off"]).model.fast_path == "off"
+    assert load_config("cpu-smoke", ["model.fast_path=on"]).model.fast_path == "on"
+    with pytest.raises(ConfigError, match="model.fast_path"):
+        load_config("cpu-smoke", ["model.fast_path=fast"])

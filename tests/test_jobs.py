@@ -1,5 +1,6 @@
 """The cluster path end to end: `ray start --head` on loopback (token auth), `ray job submit`
-of jobs/train.py and jobs/sweep.py, and cleanup of exactly the processes this module started."""
+of jobs/doctor.py (a training run, its resume and evaluation) and jobs/sweep.py, and cleanup of
+exactly the processes this module started."""
 
 import os
 import secrets
@@ -57,29 +58,6 @@ def _submit(submit: list[str], env: dict) -> subprocess.CompletedProcess:
     return wait_for("the head's job agent to take a submission", submitted, poll_s=3)[0]
 
 
-def test_ray_job_submit_trains_on_the_cluster(head, tmp_path):
-    address, env = head
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    submit = [RAY, "job", "submit", "--address", address, "--working-dir", str(REPO), "--",
-              sys.executable, "jobs/train.py", "--preset", "cpu-smoke", "--name", "submitted",
-              "--max-steps", "2", "--set", "train.val_every=2", "--set", "data.train_sequences=4",
-              "--set", "data.val_sequences=1", "--storage", str(tmp_path / "ray"),
-              "--mlflow-uri", uri]
-    done = _submit(submit, env)
-    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
-    assert "succeeded" in done.stdout + done.stderr
-    assert "run submitted: 2 steps" in done.stdout
-    runs = MlflowClient(uri).search_runs(
-        [MlflowClient(uri).get_experiment_by_name("occprophet").experiment_id])
-    assert len(runs) == 1 and runs[0].info.status == "FINISHED"
-    assert runs[0].data.tags.get("ray_submission_id", "").startswith("raysubmit_")
-    # without the token the cluster refuses the client
-    anonymous = {k: v for k, v in env.items() if k != "RAY_AUTH_TOKEN"}
-    refused = subprocess.run([RAY, "job", "list", "--address", address], env=anonymous,
-                             capture_output=True, text=True, timeout=120)
-    assert refused.returncode != 0
-
-
 def test_ray_job_submit_runs_a_sweep(head, tmp_path):
     """jobs/sweep.py as a Ray job: the driver joins through RAY_ADDRESS and runs Tune there."""
     address, env = head
@@ -104,9 +82,10 @@ def test_ray_job_submit_runs_a_sweep(head, tmp_path):
 
 def test_the_doctor_as_a_ray_job_passes_and_names_a_failing_step(head, tmp_path):
     """`ray job submit -- occprophet doctor --quick`: the real training path on the cluster
-    (run, resume, evaluate, MLflow), one table, exit 0; then the same with a training config
-    no worker can run: that row FAILs with a one-line reason (before any worker starts), what
-    needs it is skipped, exit 1."""
+    (a Ray Train run from a submitted job, its resume, evaluate, MLflow runs tagged with the
+    submission), one table, exit 0; then the same with a training config no worker can run:
+    that row FAILs with a one-line reason (before any worker starts), what needs it is
+    skipped, exit 1.  (jobs/train.py is the same two-line entrypoint for `occprophet train`.)"""
     address, env = head
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     submit = [RAY, "job", "submit", "--address", address, "--working-dir", str(REPO), "--",
@@ -125,6 +104,12 @@ def test_the_doctor_as_a_ray_job_passes_and_names_a_failing_step(head, tmp_path)
     runs = client.search_runs([client.get_experiment_by_name("occprophet-doctor").experiment_id])
     assert sorted(r.info.status for r in runs) == ["FINISHED", "FINISHED"]
     assert {r.data.tags.get("occprophet.resumed_from_step") for r in runs} == {None, "2"}
+    assert all(r.data.tags.get("ray_submission_id", "").startswith("raysubmit_") for r in runs)
+    # without the token the cluster refuses the client
+    anonymous = {k: v for k, v in env.items() if k != "RAY_AUTH_TOKEN"}
+    refused = subprocess.run([RAY, "job", "list", "--address", address], env=anonymous,
+                             capture_output=True, text=True, timeout=120)
+    assert refused.returncode != 0
 
     failing = _submit(submit[:-4] + ["--set", "train.batch_size=1000", "--mlflow-uri", uri,
                                      "--storage", str(tmp_path / "doctor-failing")], env)

@@ -9,7 +9,6 @@ distribution with the batch's sparse ``depth`` targets.
 
 from __future__ import annotations
 
-import contextlib
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
 
@@ -18,6 +17,7 @@ import torch.nn.functional as F
 from torch.utils.checkpoint import checkpoint
 
 from ..data.batch import IGNORE_LABEL
+from ..geometry import autocast_off
 
 
 def class_weights(num_classes: int, class_weight: float = 5.0,
@@ -151,9 +151,7 @@ def depth_loss(pred: torch.Tensor, target: torch.Tensor, start: float, step: flo
                          "disagree on the leading dims")
     index, valid = depth_bin_targets(downsample_min_depth(target, stride, (feat_h, feat_w)),
                                      start, step, bins)                 # (..., h, w)
-    no_autocast = (torch.autocast(pred.device.type, enabled=False)
-                   if pred.device.type in ("cuda", "cpu") else contextlib.nullcontext())
-    with no_autocast:
+    with autocast_off(pred):
         prob = pred.float()
         bin_ids = torch.arange(bins, device=pred.device)[:, None, None]  # (D, 1, 1)
         onehot = (index.unsqueeze(-3) == bin_ids).float()                # (..., D, h, w)

@@ -15,7 +15,7 @@ model:
   lift_channels: 16
   ocfnet_channels: 16
   ocfnet_fpn_channels: 48
-# class weight 20 -> 10 over the run (chosen on a demo A/B at 4e4aed0, 2026-12-16: docs/cpu-recipe.md)
+# class weight 20 -> 10 over the run (chosen on a demo A/B: docs/cpu-recipe.md)
 loss: {depth_weight: 3.0, class_weight_final: 10.0}
 data: {dataset: synthetic, train_sequences: 480, val_sequences: 100, num_workers: 1, synthetic_density: 2.0}
 # 2 workers x 240 steps (one epoch, ~2.9 s a step on 2 cores) plus the 100-sequence comparison: ~15 min
