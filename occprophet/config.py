@@ -23,7 +23,7 @@ from .storage import resolve_storage
 Backbone = Literal["r18", "r34", "r34-dcn-gc", "r50"]
 Representation = Literal["e4a", "bev", "tpv"]
 ForecasterMode = Literal["conditional", "conditional_ta", "linear"]
-Architecture = Literal["occprophet", "ocfnet"]
+Architecture = Literal["occprophet", "ocfnet", "bevdet4d"]
 WarpMode = Literal["bilinear", "nearest", "off", "released"]
 #: where F_motion comes from: the cameras (the paper), or the observed frames' ground-truth
 #: occupancy (the world-model setting: forecasting without perception)
@@ -136,6 +136,7 @@ VOXEL_PART_FIELDS = {
     "occprophet": ("representation", "observer", "forecaster", "forecaster_kernel_size",
                    "refiner", *REPRESENTATION_ARGS),
     "ocfnet": ("ocfnet_channels", "ocfnet_fpn_channels"),
+    "bevdet4d": ("bev_channels",),
 }
 
 
@@ -193,6 +194,8 @@ class ModelConfig(_Strict):
     # OCFNet voxel part (architecture=ocfnet)
     ocfnet_channels: int = Field(96, ge=1)
     ocfnet_fpn_channels: int = Field(192, ge=1)
+    # BEVDet4D voxel part (architecture=bevdet4d): the BEV encoder's base width (BEVDet's 64)
+    bev_channels: int = Field(64, ge=1)
     # time
     past_frames: int = Field(3, ge=1)
     future_frames: int = Field(4, ge=1)
@@ -385,11 +388,11 @@ class Config(_Strict):
             # occupancy in there is no image side, so no backbone to speak of)
             raise ValueError("model.architecture='ocfnet' requires model.backbone='r50'")
         voxel_stages = self.train.recompute_stages & VOXEL_STAGES
-        if self.model.architecture == "ocfnet" and voxel_stages:
+        if self.model.architecture != "occprophet" and voxel_stages:
             raise ValueError(
                 f"train.recompute={self.train.recompute!r} recomputes "
-                f"{', '.join(sorted(voxel_stages))}, which model.architecture='ocfnet' does not have: "
-                f"list only {sorted(IMAGE_STAGES)}")
+                f"{', '.join(sorted(voxel_stages))}, which model.architecture="
+                f"'{self.model.architecture}' does not have: list only {sorted(IMAGE_STAGES)}")
         return self
 
     def to_flat_dict(self) -> dict[str, Any]:

@@ -41,6 +41,8 @@ COMPONENTS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("forecaster", (".forecaster",)),
     ("refiner", (".refiner",)),
     ("heads", ("_head", ".head")),
+    ("bev_encoder", (".bev_encoder",)),
+    ("bev_neck", (".bev_neck",)),
     ("voxel_encoder", (".encoder",)),
     ("predictor", (".predictor.",)),
     ("fpn3d", (".neck",)),

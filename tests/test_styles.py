@@ -11,7 +11,7 @@ from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
 from occprophet.model.branch import ForecastBranch
-from occprophet.model.e4a import make_e4a_factory
+from occprophet.model.variants import REPRESENTATIONS
 from occprophet.model.layers import count_parameters
 from occprophet.model.styles import (
     BEVStyle, PlaneTemporalFusion, PlaneUNet, TPVStyle, level_widths, make_bev_factory,
@@ -174,8 +174,7 @@ PAPER_MACS = {"bev": 417.2, "tpv": 664.5, "e4a": 812.5}
 
 @pytest.mark.parametrize("style", ["bev", "tpv", "e4a"])
 def test_paper_size_voxel_part_cost_matches_envelope(style):
-    kw = {k: v for k, v in PAPER.items() if k != "feature_shape" or style != "e4a"}
-    factory = (make_e4a_factory if style == "e4a" else MAKERS[style])(**kw)
+    factory = REPRESENTATIONS[style](**PAPER)        # one factory signature for every style
     params, macs = _voxel_part_cost(factory)
     assert abs(macs / 1e9 - PAPER_MACS[style]) <= 0.01 * PAPER_MACS[style]
     env_params, env_macs = ENVELOPE[style]

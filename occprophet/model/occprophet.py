@@ -1,6 +1,6 @@
-"""OccProphet (Chen et al., ICLR 2025) and the Cam4DOcc OCFNet baseline on one image side.
+"""OccProphet (Chen et al., ICLR 2025) and the comparison methods of its Table 1 on one image side.
 
-Both models share the camera path: a ResNet + SECOND-FPN image encoder, a BEVDepth-style depth
+Every architecture shares the camera path: a ResNet + SECOND-FPN image encoder, a BEVDepth-style depth
 net with LSS lifting and sum voxel pooling into each frame's own ego grid, a backward warp of
 the past frames into the present frame, and six ego-motion pose channels.  They differ in the
 voxel part, which turns that 4-D feature ``F_motion`` into future occupancy and flow:
@@ -9,6 +9,8 @@ voxel part, which turns that 4-D feature ``F_motion`` into future occupancy and 
   each followed by its head (``OccProphetVoxelNet``).
 * OCFNet: 3-D ResNet encoder, per-level predictor blocks, 3-D FPN and multi-level heads
   (``OCFNetVoxelNet``).
+* BEVDet4D as a forecaster: a BEV per frame, a 2-D ResNet + FPN-LSS, a channel-to-height head
+  (``BEVDet4DVoxelNet``; occupancy only).
 
 With ``model.input: occupancy`` (the world-model setting) no image side is built: F_motion is
 made from the observed frames' ground-truth labels (``occupancy_input.py``) + the pose channels.
@@ -26,6 +28,7 @@ from torch import nn
 from ..config import IMAGE_STAGES, VOXEL_STAGES, CameraConfig, GridConfig, ModelConfig
 from ..data.batch import observed_occupancy
 from ..geometry import past_to_present, pose_channels, warp_to_present
+from .bevdet4d import BEVDet4DVoxelNet
 from .branch import ForecastBranch
 from .fast import set_fast_path
 from .heads import FlowHead, OccupancyHead
@@ -77,6 +80,19 @@ class OccProphetVoxelNet(nn.Module):
         return {"occupancy": occ, "flow": flow}
 
 
+#: ``model.architecture`` -> its voxel part, built from (model config, F_motion channels,
+#: feature grid): the image side and everything around the voxel part are shared
+VOXEL_NETS = {
+    "occprophet": OccProphetVoxelNet,
+    "ocfnet": lambda m, channels, shape: OCFNetVoxelNet(
+        channels, m.past_frames, m.output_frames, m.num_classes,
+        channels=m.ocfnet_channels, fpn_channels=m.ocfnet_fpn_channels),
+    "bevdet4d": lambda m, channels, shape: BEVDet4DVoxelNet(
+        channels, m.past_frames, m.output_frames, m.num_classes, shape,
+        channels=m.bev_channels, fold_height=not m.uses_cameras),
+}
+
+
 class OccupancyForecastModel(nn.Module):
     """Surround-camera video (3 frames) -> occupancy logits and flow for T' slots.
 
@@ -117,12 +133,7 @@ class OccupancyForecastModel(nn.Module):
             self.occupancy_input = OccupancyInput(m.num_classes, g.feature_stride)
             voxel_channels = self.occupancy_input.out_channels
         motion_channels = voxel_channels + POSE_CHANNELS
-        if m.architecture == "occprophet":
-            self.voxel_net = OccProphetVoxelNet(m, motion_channels, g.feature_shape)
-        else:
-            self.voxel_net = OCFNetVoxelNet(
-                motion_channels, m.past_frames, m.output_frames, m.num_classes,
-                channels=m.ocfnet_channels, fpn_channels=m.ocfnet_fpn_channels)
+        self.voxel_net = VOXEL_NETS[m.architecture](m, motion_channels, g.feature_shape)
         if m.voxel_norm == "group":
             batch_norm_to_group_norm(self.voxel_net)
         set_fast_path(self, m.fast_path)
@@ -173,14 +184,14 @@ class OccupancyForecastModel(nn.Module):
         if self.uses_cameras:
             self.image_encoder.trunk.recompute = "image_encoder" in stages
             self.lift.recompute = "lift" in stages
-        if isinstance(self.voxel_net, OccProphetVoxelNet):
+        if hasattr(self.voxel_net, "set_recompute"):
             self.voxel_net.set_recompute(frozenset(stages) - IMAGE_STAGES)
 
     @property
     def recomputable_stages(self) -> frozenset[str]:
         """The stages :meth:`set_recompute` takes; the image side's also without
         cameras (``recompute: true`` names them; there is nothing to recompute)."""
-        if isinstance(self.voxel_net, OccProphetVoxelNet):
+        if hasattr(self.voxel_net, "set_recompute"):
             return IMAGE_STAGES | VOXEL_STAGES
         return IMAGE_STAGES
 
