@@ -188,14 +188,12 @@ class ModelConfig(_Strict):
     channels_per_head: int = Field(32, ge=1)
     height_kernel_size: int = Field(3, ge=1)
     in_proj_kernel_size: int = Field(3, ge=1)
-    # how the voxel part executes, not what it is: its speed rewrites (occprophet/model/fast/,
-    # the same function to float rounding) "auto" where measured faster (CPU), "on", "off"
+    # how it executes, not what it is: model/fast/'s rewrites ("auto": where measured faster)
     fast_path: FastPath = "auto"
     # OCFNet voxel part (architecture=ocfnet)
     ocfnet_channels: int = Field(96, ge=1)
     ocfnet_fpn_channels: int = Field(192, ge=1)
-    # BEVDet4D voxel part (architecture=bevdet4d): the BEV encoder's base width (BEVDet's 64)
-    bev_channels: int = Field(64, ge=1)
+    bev_channels: int = Field(64, ge=1)  # BEVDet4D (architecture=bevdet4d): BEV encoder width
     # time
     past_frames: int = Field(3, ge=1)
     future_frames: int = Field(4, ge=1)
