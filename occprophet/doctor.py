@@ -188,15 +188,15 @@ class Doctor:
         from .train.run_spec import RunSpec
 
         gpus = self.facts.get("gpus", 0)
-        return RunSpec(name=name, resume_from=resume_from, workers=2 if gpus >= 2 else 1, gpus_per_worker=1 if gpus else 0,
+        return RunSpec(name=name, resume_from=resume_from, workers=2 if gpus >= 2 else 1,
+                       gpus_per_worker=1 if gpus else 0,
                        storage=self.o.storage or str(self.workdir / "runs"),
                        tracking_uri=self.facts["mlflow_uri"], experiment=DOCTOR_EXPERIMENT,
                        address=self.o.address, max_failures=0, log_profile=False,
                        system_metrics=False)
 
     def _train(self) -> str:
-        from .collectives import CPU_BACKEND, GPU_BACKEND
-        from .train.driver import check_run, train_checked
+        from .train.driver import check_run, process_group_backend, train_checked
 
         cfg = _train_config(self.o)
         spec = check_run(cfg, self._run_spec(f"doctor-{time.strftime('%Y%m%d-%H%M%S')}"))
@@ -207,7 +207,7 @@ class Doctor:
         if summary.get("steps") != STEPS or not _finite(summary["metrics"].get("val/loss")):
             raise StepFailed(f"the run ended at step {summary.get('steps')} of {STEPS} with "
                              f"val/loss {summary['metrics'].get('val/loss')}")
-        backend = GPU_BACKEND if spec.gpus_per_worker else CPU_BACKEND
+        backend = process_group_backend(spec.gpus_per_worker > 0)
         return (f"{STEPS} steps on {spec.workers} worker(s) "
                 f"({'GPU' if spec.gpus_per_worker else 'CPU'}, {backend}) in {summary['wall_s']} s, "
                 f"{STEPS // VAL_EVERY} validations + checkpoints, val/loss "
@@ -266,6 +266,7 @@ class Doctor:
                              "sequences of 2")
         return f"{Path(checkpoint).name} on {device}: 2 sequences, GMO IoU_c {score:.2f}"
 
+
 # --------------------------------------------------------------------------------- helpers
 
 def _train_config(o: DoctorOptions):
@@ -285,7 +286,7 @@ def _paper_model(o: DoctorOptions, facts: dict[str, Any]) -> tuple[str, str]:
     cfg = load_config(o.paper_preset)
     device = default_device()
     on_gpu = device == "cuda"
-    # a CPU node gets the forward only: the paper train step needs ~24 GB and minutes there
+    # a CPU node gets the forward only: the paper train step needs ~15 GB and minutes there
     report = measure(cfg, device, iters=3 if on_gpu else 1, warmup=1 if on_gpu else 0,
                      train_step=on_gpu)
     forward = report["forward"]
@@ -300,6 +301,7 @@ def _paper_model(o: DoctorOptions, facts: dict[str, Any]) -> tuple[str, str]:
                  f"{step['peak_memory_mb'] / 1024:.1f} GB (paper {PAPER_MEMORY_GB:g} GB)")
         return PASS, text
     return INFO, text + "; train step: GPU only"
+
 
 def _data_path(o: DoctorOptions, facts: dict[str, Any]) -> tuple[str, str]:
     """One data worker's sequences/s against the measured training rate."""
@@ -321,7 +323,6 @@ def _data_path(o: DoctorOptions, facts: dict[str, Any]) -> tuple[str, str]:
                              f"~{100 * rate / per_worker:.0f} % of its time")
     text += f": data.num_workers >= {needed} (preset: {cfg.data.num_workers})"
     return (WARN if cfg.data.num_workers < needed else PASS), text
-
 
 
 def _generators() -> str:
