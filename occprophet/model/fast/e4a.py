@@ -167,7 +167,7 @@ def _conv_of_zero_padded(down: nn.Module, unpadded: torch.Tensor, pad: list[int]
     kept for the backward, is the real volume plus the few zeros its live outputs read (at the
     paper grid: the Refiner's first down-sampling conv on Z 11 instead of 16, and no 16-deep copy
     at all).  ``skip`` is ``unpadded``, or with ``frames`` = (B, dropped) each sequence's frames
-    from ``dropped`` on (:func:`.layers.pad_and_pick`).  None if ``down`` is not such a block."""
+    from ``dropped`` on (:func:`.layouts.pad_and_pick`).  None if ``down`` is not such a block."""
     conv, *norm_act = down
     if (not isinstance(conv, nn.Conv3d) or conv.bias is not None or conv.padding_mode != "zeros"
             or conv.dilation != (1, 1, 1)):
@@ -176,7 +176,7 @@ def _conv_of_zero_padded(down: nn.Module, unpadded: torch.Tensor, pad: list[int]
     padded = [n + p for n, p in zip(size, pad)]
     live = [_live_length(n, full, conv, axis) for axis, (n, full) in enumerate(zip(size, padded))]
     # the pad is a copy anyway, so it writes channels-last on CPU, where this conv's backward
-    # is then ~2x faster and skips a reorder copy of its input-sized gradient (NCDHW does both)
+    # is then faster and skips a reorder copy of its input-sized gradient (NCDHW does both)
     layout = torch.channels_last_3d if unpadded.device.type == "cpu" else torch.contiguous_format
     zeros = [n - s for n, s in zip(live, size)]
     if frames is None:

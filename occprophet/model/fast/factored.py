@@ -126,9 +126,7 @@ def _factored_conv(conv: nn.Conv3d, plane: torch.Tensor,
 #: the smallest outputs (Z' deep, X'Y'Z' voxels per sample) whose norm runs on the factors: each
 #: of its ~12 passes over the plane factor (N, 3, Co, X', Y') costs 3 / Z' of a pass over the
 #: volume, against the ~6 volume passes of the norm it replaces, so it pays from Z' ~ 6; and its
-#: ~40 small ops cost more than a small volume's passes (measured, cpu-smoke train step with the
-#: factored norm at its 16 x 16 x 8 top level: 6-12 % slower; the paper's 64 x 64 x 8 and
-#: 128 x 128 x 16 levels: faster)
+#: ~40 small ops cost more than a small volume's passes (docs/performance.md, "Why each layout")
 FACTORED_NORM_MIN_DEPTH = 8
 FACTORED_NORM_MIN_VOXELS = 32768
 

@@ -24,14 +24,12 @@ def conv_in_fast_layout(conv: nn.Module, x: torch.Tensor) -> torch.Tensor:
     """``conv(x)`` with an NCDHW result; on CPU a stride-1 3-D conv (kernel > 1) runs
     channels-last.
 
-    Why: the contiguous CPU kernels' backward is several times slower (measured with 2 threads,
-    (9, 8 -> 8, 64x64x8): 7.6 s vs 0.35 s; (3, 70 -> 32, 128x128x11): 5.0 s vs 4.2 s).  A
-    stride-2 conv runs faster channels-last too (forward and input gradient ~2x at
-    (9, 32 -> 64, 128x128x11)), but converting its input and gradient costs as much, so only a
-    producer that writes its input anyway (:func:`pad_high_end`) runs it so; 1x1x1 convs were
-    not measured.  The result is made contiguous again because the channels-last BatchNorm /
-    GroupNorm kernels accumulate their statistics in plain fp32 sums (relative error ~1e-4 at
-    786k voxels against ~1e-7 contiguous), and the two copies cost little next to the conv.
+    Why: the contiguous CPU kernels' backward is several times slower.  A stride-2 conv runs
+    faster channels-last too, but converting its input and gradient costs as much, so only a
+    producer that writes its input anyway (:func:`pad_high_end`) runs it so.  The result is made
+    contiguous again because the channels-last BatchNorm / GroupNorm kernels accumulate their
+    statistics less accurately, and the two copies cost little next to the conv.  The figures:
+    docs/performance.md, "Why each layout".
     """
     memory_format = fast_conv_format(conv, x)
     if memory_format == torch.contiguous_format:
