@@ -13,8 +13,8 @@ Conventions (see ``data/batch.py``):
   matrices elementwise (:func:`small_matmul`, :func:`transform_points`: never a TF32 or bf16
   matmul kernel) and invert them in closed form (:func:`inverse_3x3`), and nothing in them
   builds a tensor from Python data or reads a value back, so on a GPU they never wait on the
-  host.  Under bf16 autocast a matmul-based frustum moved points by up to 0.41 m at paper size
-  (pixel u ~ 799 stored to 4 px), half a feature voxel.
+  host.  (A matmul-based frustum under bf16 autocast put points into the wrong feature voxel:
+  docs/gpu.md.)
 """
 
 from __future__ import annotations

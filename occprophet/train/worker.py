@@ -72,14 +72,13 @@ class WorkerLoop:
     # ------------------------------------------------------------------------------------
 
     def run(self) -> None:
+        # the run's own latest checkpoint (a restart, a resume), else the one it starts from
         checkpoint = ray.train.get_checkpoint()
-        if checkpoint is not None:
-            with checkpoint.as_directory() as directory:
-                self.runner.restore(directory)
-            self.resumed_from = self.runner.state.step
-        elif self.spec.resume_from:
+        if checkpoint is not None or self.spec.resume_from:
             from ..storage import local_copy
-            with local_copy(self.spec.resume_from) as directory:
+            source = (checkpoint.as_directory() if checkpoint is not None
+                      else local_copy(self.spec.resume_from))
+            with source as directory:
                 self.runner.restore(directory)
             self.resumed_from = self.runner.state.step
         if self.rank == 0:
